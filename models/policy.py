@@ -1,0 +1,76 @@
+"""The Policy interface every model implements, and the batch types it consumes.
+
+Shapes: B batch, T action chunk length, A action dim (7), H/W image size.
+Images arrive as uint8 (B, H, W, 3); a policy converts and normalises them itself, and keeps
+its normalisation statistics as buffers so that a checkpoint alone is enough to act.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass
+class Observation:
+    """Current observation of B environments or samples."""
+
+    rgb_static: torch.Tensor  # (B, H, W, 3) uint8
+    rgb_gripper: torch.Tensor  # (B, h, w, 3) uint8
+    robot_obs: torch.Tensor | None = None  # (B, 15) float32, raw (unnormalised)
+
+
+@dataclass
+class Goal:
+    """A goal per sample: a language instruction or a goal image (exactly one is set)."""
+
+    lang: list[str] | None = None  # B instructions
+    rgb_static: torch.Tensor | None = None  # (B, H, W, 3) uint8 goal image
+
+    def __post_init__(self) -> None:
+        if (self.lang is None) == (self.rgb_static is None):
+            raise ValueError("Goal needs exactly one of lang or rgb_static")
+
+
+@dataclass
+class TrainBatch:
+    """Windows of play data, all with an image goal; `lang` is set for labelled windows."""
+
+    obs: Observation
+    actions: torch.Tensor  # (B, T, A) float32 in [-1, 1]
+    goal_rgb_static: torch.Tensor  # (B, H, W, 3) uint8
+    future_rgb_static: torch.Tensor  # (B, H, W, 3) uint8, frame t+v for MGF
+    future_rgb_gripper: torch.Tensor  # (B, h, w, 3) uint8
+    lang: list[str] | None = None  # B instructions when every window is labelled
+
+
+@dataclass
+class PlayBatch:
+    """One training step's data, as in the paper: labelled windows and all play windows."""
+
+    vis: TrainBatch  # windows from all play data (image goals)
+    lang: TrainBatch | None = None  # language-labelled windows (both goal kinds)
+
+
+class Policy(nn.Module, ABC):
+    """A goal-conditioned action-chunk policy."""
+
+    @abstractmethod
+    def compute_loss(self, batch: PlayBatch) -> tuple[torch.Tensor, dict[str, float]]:
+        """Total training loss and a flat dict of named scalar parts."""
+
+    @abstractmethod
+    def predict_actions(
+        self, obs: Observation, goal: Goal, noise: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Action chunks (B, T, A); `noise` (B, T, A) fixes a sampler's start for determinism."""
+
+    def reset(self) -> None:
+        """Forget per-episode state (caches of goal embeddings, counters)."""
+
+    @abstractmethod
+    def set_normalization(self, stats: dict) -> None:
+        """Store dataset statistics (`robot_obs` mean/std, action bounds) as buffers."""

@@ -1,0 +1,121 @@
+"""Simulation workers: one environment each, stepped in chunks; Ray actors or in-process.
+
+A worker runs a whole predicted action chunk per call and checks the task oracle after every
+step, so the driver makes one round trip per chunk per environment and batches the policy's
+inference across all workers between rounds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+OBS_KEYS = ("rgb_static", "rgb_gripper", "robot_obs")
+
+
+class ChainWorker:
+    """Owns one play-table env and the oracle; executes chunks for the chain protocol."""
+
+    def __init__(self, env_cfg) -> None:
+        from platform.envs.playtable.env import PlayTableEnv
+        from platform.envs.playtable.tasks import TaskOracle
+
+        self.env = PlayTableEnv(env_cfg)
+        self.oracle = TaskOracle()
+        self.start_info: dict | None = None
+        self.task: str | None = None
+        self.obs: dict | None = None
+
+    def start_chain(self, symbolic: dict, seed: int) -> None:
+        """Reset the scene to a symbolic state (blocks placed from `seed`)."""
+        self.obs = self.env.reset(seed=seed, state={"symbolic": symbolic})
+
+    def start_task(self, task: str) -> dict:
+        """Begin a subtask: remember the scene as the oracle's start; return the observation."""
+        self.task = task
+        self.start_info = self.env.get_info()
+        return _policy_obs(self.obs)
+
+    def run_chunk(self, actions: np.ndarray, max_steps: int) -> tuple[dict, bool, int]:
+        """Execute up to `max_steps` actions of the chunk; stop at the first oracle success."""
+        success, steps = False, 0
+        for action in np.asarray(actions, dtype=np.float64)[:max_steps]:
+            action = action.copy()
+            action[:6] = np.clip(action[:6], -1.0, 1.0)
+            action[6] = 1.0 if action[6] >= 0 else -1.0  # the env takes a binary gripper
+            self.obs, _ = self.env.step(action)
+            steps += 1
+            info = self.env.get_info()
+            if self.oracle.get_task_info_for_set(self.start_info, info, {self.task}):
+                success = True
+                break
+        return _policy_obs(self.obs), success, steps
+
+    def ping(self) -> bool:
+        """Liveness check."""
+        return True
+
+
+def _policy_obs(obs: dict) -> dict:
+    return {k: obs[k] for k in OBS_KEYS}
+
+
+class WorkerPool:
+    """N workers behind one interface: Ray actors (`use_ray`) or plain objects in-process.
+
+    A Ray actor that dies is replaced (up to `max_restarts` times in all); the caller is told
+    which worker restarted so it can rerun that worker's chain from the start.
+    """
+
+    def __init__(self, make: Callable[[], Any], n: int, use_ray: bool, worker_cpus: float = 0.0,
+                 max_restarts: int = 3) -> None:
+        self.use_ray = use_ray
+        self.restarts_left = max_restarts
+        self.restarts = 0
+        if use_ray:
+            import ray
+
+            self._actor_cls = ray.remote(num_cpus=worker_cpus, max_restarts=0)(ChainWorker)
+        self._make = make
+        self.workers = [self._new() for _ in range(n)]
+
+    def _new(self):
+        return self._actor_cls.remote(*self._make()) if self.use_ray else ChainWorker(*self._make())
+
+    def call(self, calls: list[tuple[int, str, tuple]]) -> tuple[dict[int, Any], list[int]]:
+        """Run `(worker, method, args)` calls in parallel; return results and restarted workers."""
+        if not self.use_ray:
+            return {w: getattr(self.workers[w], m)(*a) for w, m, a in calls}, []
+        import ray
+
+        futures = {w: getattr(self.workers[w], m).remote(*a) for w, m, a in calls}
+        results, failed = {}, []
+        for w, fut in futures.items():
+            try:
+                results[w] = ray.get(fut)
+            except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError):
+                failed.append(w)
+        for w in failed:
+            if self.restarts_left <= 0:
+                raise RuntimeError(f"eval worker {w} crashed and no restarts are left")
+            self.restarts_left -= 1
+            self.restarts += 1
+            print(f"[eval] worker {w} crashed; replacing it and rerunning its chain", flush=True)
+            self.workers[w] = self._new()
+        return results, failed
+
+    def kill_for_test(self, w: int) -> None:
+        """Kill worker `w`'s process (used to test recovery)."""
+        import ray
+
+        ray.kill(self.workers[w], no_restart=True)
+
+    def close(self) -> None:
+        """Stop all actors."""
+        if self.use_ray:
+            import ray
+
+            for w in self.workers:
+                ray.kill(w, no_restart=True)

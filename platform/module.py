@@ -1,0 +1,136 @@
+"""PolicyModule: the LightningModule that trains any registered `models.Policy`.
+
+It owns what every policy shares: AdamW (paper Tab. hyperparameters), warm-up + cosine
+learning rate, EMA weights (used for evaluation, as in the authors' code), and per-step
+seeding so a resumed run reproduces an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+
+from models.policy import Observation, PlayBatch, Policy, TrainBatch
+from platform.data import keys
+
+
+def to_train_batch(stacked: dict[str, Any], with_lang: bool) -> TrainBatch:
+    """Stacked numpy Sample arrays (see platform.data.keys) -> a TrainBatch of tensors."""
+
+    def t(name: str) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(stacked[name]))
+
+    return TrainBatch(
+        obs=Observation(rgb_static=t(keys.RGB_STATIC), rgb_gripper=t(keys.RGB_GRIPPER),
+                        robot_obs=t(keys.ROBOT_OBS).float()),
+        actions=t(keys.ACTIONS).float(),
+        goal_rgb_static=t(keys.GOAL_RGB_STATIC),
+        future_rgb_static=t(keys.FUTURE_RGB_STATIC),
+        future_rgb_gripper=t(keys.FUTURE_RGB_GRIPPER),
+        lang=list(stacked[keys.LANG_TEXT]) if with_lang else None,
+    )
+
+
+def to_play_batch(batch: dict[str, Any]) -> PlayBatch:
+    """`PlayBatchSampler.batch(step)` output -> PlayBatch."""
+    lang = batch.get("lang")
+    return PlayBatch(
+        vis=to_train_batch(batch["vis"], with_lang=False),
+        lang=to_train_batch(lang, with_lang=True) if lang is not None else None,
+    )
+
+
+class StepBatches(torch.utils.data.IterableDataset):
+    """Yields the batches of steps start_step .. max_steps-1; batch k depends only on (seed, k)."""
+
+    def __init__(self, sampler, start_step: int, max_steps: int) -> None:
+        super().__init__()
+        self.sampler = sampler
+        self.start_step = start_step
+        self.max_steps = max_steps
+
+    def __iter__(self):
+        for step in range(self.start_step, self.max_steps):
+            yield to_play_batch(self.sampler.batch(step))
+
+
+def lr_factor(step: int, warmup: int, total: int, start: float, final: float) -> float:
+    """Linear warm-up from `start` to 1, then cosine decay to `final` at `total` steps."""
+    if warmup > 0 and step < warmup:
+        return start + (1.0 - start) * step / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def ema_decay(step: int, power: float, max_decay: float) -> float:
+    """EMA decay with warm-up, 1 - (1 + step)^-power, capped (authors' EMA without apex)."""
+    return min(max_decay, 1.0 - (1.0 + step) ** (-power))
+
+
+class PolicyModule(L.LightningModule):
+    """Wraps a Policy for Lightning; `ema_state` holds the evaluation weights."""
+
+    def __init__(self, policy: Policy, train_cfg, seed: int) -> None:
+        super().__init__()
+        self.policy = policy
+        self.train_cfg = train_cfg
+        self.seed = seed
+        self.ema_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+        self.last_metrics: dict[str, float] = {}
+
+    def on_train_batch_start(self, batch: PlayBatch, batch_idx: int) -> None:
+        """Seed torch from (seed, step): noise levels, masks and dropout replay on resume."""
+        torch.manual_seed(self.seed * 1_000_003 + self.global_step)
+
+    def training_step(self, batch: PlayBatch, batch_idx: int) -> torch.Tensor:
+        """One optimisation step of the policy's own loss."""
+        loss, metrics = self.policy.compute_loss(batch)
+        self.last_metrics = {f"train/{k}": float(v) for k, v in metrics.items()}
+        self.last_metrics["train/lr"] = float(self.optimizers().param_groups[0]["lr"])
+        return loss
+
+    def on_train_batch_end(self, outputs: Any, batch: PlayBatch, batch_idx: int) -> None:
+        """Update the EMA weights after the optimiser step."""
+        cfg = self.train_cfg
+        decay = ema_decay(self.global_step, cfg.ema_power, cfg.ema_decay)
+        with torch.no_grad():
+            for name, value in self.policy.state_dict().items():
+                ema = self.ema_state[name]
+                if ema.device != value.device:
+                    ema = self.ema_state[name] = ema.to(value.device)
+                if value.dtype.is_floating_point:
+                    ema.mul_(decay).add_(value.detach(), alpha=1.0 - decay)
+                else:
+                    ema.copy_(value)
+
+    def configure_optimizers(self):
+        """AdamW over all parameters with warm-up + cosine schedule, stepped per step."""
+        cfg = self.train_cfg
+        params = [p for p in self.policy.parameters() if p.requires_grad]
+        opt = torch.optim.AdamW(params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt,
+            lambda step: lr_factor(
+                step, cfg.warmup_steps, cfg.max_steps, cfg.warmup_start_factor, cfg.final_lr_factor
+            ),
+        )
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        """Keep the EMA weights in the Lightning state for resuming."""
+        checkpoint["ema_state"] = {k: v.detach().cpu() for k, v in self.ema_state.items()}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        """Restore the EMA weights on resume."""
+        self.ema_state = {k: v.clone() for k, v in checkpoint["ema_state"].items()}
+
+    def export_weights(self) -> dict[str, Any]:
+        """What `policy.pt` holds: EMA and raw weights on the CPU."""
+        return {
+            "ema": {k: v.detach().cpu().clone() for k, v in self.ema_state.items()},
+            "weights": {k: v.detach().cpu().clone() for k, v in self.policy.state_dict().items()},
+        }

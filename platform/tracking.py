@@ -1,0 +1,120 @@
+"""MLflow tracking: runs, nested runs, params, metrics and artifacts.
+
+All writes go through one `Tracker` per process with explicit run ids (no global active run),
+so a sweep driver can keep a parent run and one child run per trial open at once.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from platform.config import PROJECT_ROOT
+
+PARENT_TAG = "mlflow.parentRunId"
+
+
+class Tracker:
+    """A thin MLflow client bound to one tracking URI and experiment."""
+
+    def __init__(self, uri: str, experiment: str) -> None:
+        import mlflow
+        from mlflow.tracking import MlflowClient
+
+        os.environ.setdefault("MLFLOW_ENABLE_ASYNC_LOGGING", "false")
+        mlflow.set_tracking_uri(uri)
+        self.uri = uri
+        self.client = MlflowClient(tracking_uri=uri)
+        found = self.client.get_experiment_by_name(experiment)
+        if found is None:
+            location = None
+            if uri.startswith("sqlite:") or uri.startswith("file:") or "://" not in uri:
+                # Keep artifacts beside a local store instead of wherever the process runs.
+                location = (PROJECT_ROOT / "mlartifacts").as_uri()
+            try:
+                self.experiment_id = self.client.create_experiment(
+                    experiment, artifact_location=location
+                )
+            except Exception:  # created concurrently by another process
+                self.experiment_id = self.client.get_experiment_by_name(experiment).experiment_id
+        else:
+            self.experiment_id = found.experiment_id
+
+    def start_run(
+        self, name: str, parent_run_id: str | None = None, tags: dict[str, str] | None = None
+    ) -> str:
+        """Create a run (nested under `parent_run_id` if given) and return its id."""
+        all_tags = dict(tags or {})
+        if parent_run_id:
+            all_tags[PARENT_TAG] = parent_run_id
+        run = self.client.create_run(self.experiment_id, run_name=name, tags=all_tags)
+        return run.info.run_id
+
+    def run_exists(self, run_id: str) -> bool:
+        """Whether `run_id` is a run in this store."""
+        try:
+            self.client.get_run(run_id)
+            return True
+        except Exception:
+            return False
+
+    def log_params(self, run_id: str, params: dict[str, Any]) -> None:
+        """Log a flat dict of params (values stringified; MLflow batches of 100)."""
+        from mlflow.entities import Param
+
+        existing = self.client.get_run(run_id).data.params
+        items = [
+            Param(k, str(v)[:6000]) for k, v in params.items() if k not in existing
+        ]
+        for i in range(0, len(items), 100):
+            self.client.log_batch(run_id, params=items[i : i + 100])
+
+    def log_metrics(self, run_id: str, metrics: dict[str, float], step: int | None = None) -> None:
+        """Log the finite numeric entries of `metrics` at `step`."""
+        from mlflow.entities import Metric
+        from mlflow.utils.time import get_current_time_millis
+
+        now = get_current_time_millis()
+        items = [
+            Metric(k, float(v), now, int(step or 0))
+            for k, v in metrics.items()
+            if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        ]
+        for i in range(0, len(items), 1000):
+            self.client.log_batch(run_id, metrics=items[i : i + 1000])
+
+    def log_artifact(self, run_id: str, path: str | Path, artifact_path: str | None = None) -> None:
+        """Upload a file or a directory as an artifact."""
+        path = Path(path)
+        if path.is_dir():
+            self.client.log_artifacts(run_id, str(path), artifact_path)
+        else:
+            self.client.log_artifact(run_id, str(path), artifact_path)
+
+    def log_text(self, run_id: str, text: str, artifact_file: str) -> None:
+        """Store a string as an artifact file."""
+        self.client.log_text(run_id, text, artifact_file)
+
+    def set_tags(self, run_id: str, tags: dict[str, str]) -> None:
+        """Set several tags on a run."""
+        for key, value in tags.items():
+            self.client.set_tag(run_id, key, value)
+
+    def end_run(self, run_id: str, status: str = "FINISHED") -> None:
+        """Mark a run FINISHED, FAILED or KILLED."""
+        self.client.set_terminated(run_id, status=status)
+
+
+def tracker_for(cfg) -> Tracker:
+    """The tracker an ExperimentConfig asks for."""
+    return Tracker(cfg.tracking.resolved_uri(), cfg.tracking.experiment)
+
+
+def log_run_record(tracker: Tracker, run_id: str, cfg, config_yaml: str) -> None:
+    """The run record every run carries: resolved config as params and `config.yaml`."""
+    from platform.config import flatten, to_dict
+
+    tracker.log_params(run_id, flatten(to_dict(cfg)))
+    tracker.log_text(run_id, config_yaml, "config.yaml")

@@ -1,0 +1,226 @@
+"""Train a policy: `python -m platform.train configs/<x>.yaml [--set a.b=v ...] [--resume]`.
+
+Collects the play-table dataset first if it is missing, trains with Lightning, writes atomic
+checkpoints, evaluates the final EMA weights with the benchmark's protocol (unless
+`--no-eval`), and records everything in one MLflow run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from platform.config import (
+    ConfigError,
+    ExperimentConfig,
+    dump_yaml,
+    finalize,
+    load_config,
+    resolve_path,
+)
+
+MetricsFn = Callable[[dict[str, float], int], None]
+
+
+def default_run_dir(cfg: ExperimentConfig) -> Path:
+    """`runs/<name>/seed<k>` under the repo root."""
+    return resolve_path(cfg.output_dir) / cfg.name / f"seed{cfg.seed}"
+
+
+def build_sampler(cfg: ExperimentConfig):
+    """The dataset and its deterministic step-indexed batch sampler."""
+    from platform.data.batching import PlayBatchSampler
+    from platform.data.calvin import CalvinDataset
+
+    dataset = CalvinDataset(cfg.data.calvin)
+    batch_lang = cfg.train.batch_lang if dataset.len_lang > 0 else 0
+    sampler = PlayBatchSampler(dataset, cfg.train.batch_vis, batch_lang, seed=cfg.seed)
+    return dataset, sampler
+
+
+def _make_callback(cfg, run_dir: Path, config_yaml: str, stats: dict, on_metrics: MetricsFn | None):
+    import lightning as L
+
+    from platform.checkpoint import write_checkpoint
+
+    class RunCallback(L.Callback):
+        """Progress lines, metrics to the tracker and atomic checkpoints."""
+
+        def __init__(self) -> None:
+            self.t0 = time.time()
+            self.last_step_logged = -1
+
+        def save(self, trainer, module) -> None:
+            step = trainer.global_step
+            write_checkpoint(
+                run_dir / "checkpoints", step, module.export_weights(), config_yaml, stats,
+                trainer_save=lambda p: trainer.save_checkpoint(p),
+            )
+
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
+            step = trainer.global_step  # already counts this step
+            tc = cfg.train
+            if step % tc.log_every == 0 or step == tc.max_steps:
+                metrics = dict(module.last_metrics)
+                elapsed = time.time() - self.t0
+                metrics["train/steps_per_s"] = step / max(elapsed, 1e-9) if step else 0.0
+                if on_metrics is not None:
+                    on_metrics(metrics, step)
+                parts = " ".join(
+                    f"{k.split('/')[-1]}={v:.4f}" for k, v in metrics.items() if "loss" in k
+                )
+                print(f"[train {cfg.name} seed{cfg.seed}] step {step}/{tc.max_steps} {parts} "
+                      f"({elapsed:.0f}s)", flush=True)
+            if step % tc.checkpoint_every == 0 and step < tc.max_steps:
+                self.save(trainer, module)
+
+        def on_train_end(self, trainer, module) -> None:
+            self.save(trainer, module)
+
+    return RunCallback()
+
+
+def train(
+    cfg: ExperimentConfig,
+    run_dir: Path,
+    resume: bool = False,
+    on_metrics: MetricsFn | None = None,
+) -> Path:
+    """Train `cfg` in `run_dir`; return the final checkpoint directory.
+
+    With `resume`, training continues from the newest checkpoint's step with the same data
+    order (batches are a function of (seed, step)) and the restored optimiser, scheduler, EMA.
+    """
+    import lightning as L
+    import torch
+
+    from models.registry import build_policy
+    from platform.checkpoint import latest_checkpoint
+    from platform.module import PolicyModule, StepBatches
+
+    if cfg.train.num_threads > 0:
+        torch.set_num_threads(cfg.train.num_threads)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config_yaml = dump_yaml(cfg)
+    (run_dir / "config.yaml").write_text(config_yaml)
+    dataset, sampler = build_sampler(cfg)
+    stats = dataset.statistics()
+
+    torch.manual_seed(cfg.seed)
+    policy = build_policy(cfg.policy, cfg.model)
+    policy.set_normalization(stats)
+    module = PolicyModule(policy, cfg.train, cfg.seed)
+
+    ckpt_path, start_step = None, 0
+    last = latest_checkpoint(run_dir / "checkpoints")
+    if resume and last is not None and (last / "trainer.ckpt").is_file():
+        ckpt_path = str(last / "trainer.ckpt")
+        start_step = int(torch.load(ckpt_path, map_location="cpu", weights_only=False)["global_step"])
+        print(f"[train] resuming from {last} at step {start_step}", flush=True)
+    elif resume:
+        print(f"[train] --resume: no checkpoint in {run_dir / 'checkpoints'}, starting fresh")
+    if start_step >= cfg.train.max_steps:
+        print(f"[train] already trained to step {start_step}; nothing to do")
+        return last
+
+    loader = torch.utils.data.DataLoader(
+        StepBatches(sampler, start_step, cfg.train.max_steps),
+        batch_size=None,
+        num_workers=cfg.train.num_workers,
+    )
+    trainer = L.Trainer(
+        max_steps=cfg.train.max_steps,
+        max_epochs=-1,
+        accelerator=cfg.train.accelerator,
+        devices=1,
+        precision=cfg.train.precision,
+        gradient_clip_val=cfg.train.grad_clip or None,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        callbacks=[_make_callback(cfg, run_dir, config_yaml, stats, on_metrics)],
+        default_root_dir=str(run_dir),
+    )
+    trainer.fit(module, train_dataloaders=loader, ckpt_path=ckpt_path)
+    final = latest_checkpoint(run_dir / "checkpoints")
+    assert final is not None
+    return final
+
+
+def run_experiment(
+    cfg: ExperimentConfig,
+    run_dir: Path,
+    resume: bool = False,
+    evaluate: bool = True,
+    on_metrics: MetricsFn | None = None,
+) -> dict:
+    """Dataset (collected if needed) -> training -> evaluation; returns the eval metrics."""
+    from platform.collect import ensure_dataset
+
+    ensure_dataset(cfg)
+    ckpt = train(cfg, run_dir, resume=resume, on_metrics=on_metrics)
+    result: dict = {"checkpoint": str(ckpt)}
+    if evaluate:
+        from platform.evaluate import evaluate_checkpoint
+
+        metrics = evaluate_checkpoint(ckpt, cfg)
+        result["metrics"] = metrics
+        (run_dir / "eval.json").write_text(json.dumps(metrics, indent=1))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point."""
+    parser = argparse.ArgumentParser(prog="python -m platform.train", description=__doc__)
+    parser.add_argument("config", help="configs/<x>.yaml")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    parser.add_argument("--run-dir", default=None, help="default: runs/<name>/seed<k>")
+    parser.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
+    args = parser.parse_args(argv)
+    try:
+        cfg = finalize(load_config(args.config, args.overrides))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
+
+    from platform.tracking import log_run_record, tracker_for
+
+    tracker = tracker_for(cfg)
+    run_id_file = run_dir / "mlflow_run_id"
+    run_id = run_id_file.read_text().strip() if args.resume and run_id_file.is_file() else None
+    if run_id is None or not tracker.run_exists(run_id):
+        run_id = tracker.start_run(f"{cfg.name}-seed{cfg.seed}", tags={"kind": "train"})
+        run_dir.mkdir(parents=True, exist_ok=True)
+        run_id_file.write_text(run_id)
+        log_run_record(tracker, run_id, cfg, dump_yaml(cfg))
+    try:
+        result = run_experiment(
+            cfg, run_dir, resume=args.resume, evaluate=not args.no_eval,
+            on_metrics=lambda m, s: tracker.log_metrics(run_id, m, s),
+        )
+        if "metrics" in result:
+            tracker.log_metrics(run_id, _numeric(result["metrics"]), cfg.train.max_steps)
+        tracker.log_artifact(run_id, result["checkpoint"], "checkpoint")
+    except BaseException:
+        tracker.end_run(run_id, "FAILED")
+        raise
+    tracker.end_run(run_id)
+    print(json.dumps(result.get("metrics", {}), indent=1))
+    print(f"checkpoint: {result['checkpoint']}\nmlflow run: {run_id} ({tracker.uri})")
+    return 0
+
+
+def _numeric(metrics: dict) -> dict[str, float]:
+    return {k: v for k, v in metrics.items() if isinstance(v, int | float) and not isinstance(v, bool)}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

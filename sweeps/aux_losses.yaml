@@ -1,0 +1,9 @@
+# Paper Tab. "MDTV ssl ablations": CLA and MGF each on/off, four cells.
+name: aux_losses
+description: auxiliary losses on/off (paper Tab. SSL ablations)
+base: configs/playtable_smoke.yaml
+metric: {name: eval/avg_len, mode: max}
+search: {algorithm: grid, seeds: [0]}
+params:
+  model.cla.enabled: {grid: [false, true]}
+  model.mgf.enabled: {grid: [false, true]}

@@ -1,0 +1,41 @@
+"""Shared fixtures: a local Ray cluster and an isolated, pre-migrated MLflow store."""
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MLFLOW_ENABLE_ASYNC_LOGGING", "false")
+os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+os.environ.setdefault("TUNE_DISABLE_STRICT_METRIC_CHECKING", "1")
+
+
+@pytest.fixture(scope="session")
+def ray_local():
+    """One local Ray for the whole session (starting one costs ~5 s)."""
+    import ray
+
+    from platform.cluster import init_ray
+
+    init_ray(num_cpus=2)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="session")
+def _migrated_mlflow_db(tmp_path_factory) -> Path:
+    """Create and migrate one SQLite MLflow store per session; tests get copies."""
+    from platform.tracking import Tracker
+
+    path = tmp_path_factory.mktemp("mlflow_template") / "mlflow.db"
+    Tracker(f"sqlite:///{path}", "template")
+    return path
+
+
+@pytest.fixture
+def mlflow_uri(tmp_path, _migrated_mlflow_db) -> str:
+    """A fresh MLflow store for one test (a copy of the migrated template)."""
+    path = tmp_path / "mlflow.db"
+    shutil.copy(_migrated_mlflow_db, path)
+    return f"sqlite:///{path}"

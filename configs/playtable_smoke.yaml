@@ -1,0 +1,29 @@
+# The built-in default: the play table at smoke scale, small enough for 2 CPU cores in minutes.
+# Everything not listed here comes from the dataclass defaults (platform/config.py) and the
+# `smoke` preset of the policy (models/mdt/config.py).
+name: playtable_smoke
+seed: 0
+policy: mdt
+model_preset: smoke
+env:
+  image_size_static: 96
+  image_size_gripper: 64
+data:
+  benchmark: playtable
+  collect:
+    frames_train: 6000
+    parts: 2
+    lang_fraction: 0.01   # CALVIN's label density: about 1 labelled window per 100 frames
+train:
+  max_steps: 1200
+  batch_vis: 32
+  batch_lang: 32
+  lr: 3.0e-4              # paper 1e-4 at batch 512; a tiny model on tiny batches can go higher
+  warmup_steps: 50
+  checkpoint_every: 300
+  log_every: 50
+eval:
+  num_chains: 20
+  chain_length: 5
+  max_steps_per_task: 180
+  num_workers: 2

@@ -93,8 +93,16 @@ class PolicyModule(L.LightningModule):
         self.last_metrics["train/lr"] = float(self.optimizers().param_groups[0]["lr"])
         return loss
 
-    def on_train_batch_end(self, outputs: Any, batch: PlayBatch, batch_idx: int) -> None:
-        """Update the EMA weights after the optimiser step."""
+    def optimizer_step(self, *args: Any, **kwargs: Any) -> None:
+        """Step the optimiser, then the EMA weights.
+
+        Done here rather than in `on_train_batch_end` because Lightning runs callbacks' hooks
+        before the module's, so a checkpoint written there would miss this step's EMA update.
+        """
+        super().optimizer_step(*args, **kwargs)
+        self._update_ema()
+
+    def _update_ema(self) -> None:
         cfg = self.train_cfg
         decay = ema_decay(self.global_step, cfg.ema_power, cfg.ema_decay)
         with torch.no_grad():

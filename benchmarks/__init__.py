@@ -1,0 +1,1 @@
+"""Speed and memory scripts; each prints ratios against a baseline it also runs."""

@@ -1,0 +1,248 @@
+"""Memory-mapped frame cache of a CALVIN-format split (one-time conversion).
+
+CALVIN stores one `episode_XXXXXXX.npz` per frame; reading ~16 of them per training window is
+what made the authors' loader disk-bound (digest mdt_reference_impl.md 4.1, PR #8). We convert a
+split once into one `.npy` per key (rows = frames sorted by id) and gather batches from
+memory maps.
+
+Layout of a cache directory:
+    frame_ids.npy            (N,) int64, sorted; row r holds frame frame_ids[r]
+    <key>.npy                (N, ...) for key in CACHE_KEYS, written with open_memmap
+    fingerprint.json         written last; a directory without a matching one is not a cache
+
+Builds go into a sibling temp directory and are renamed into place, so a crashed build never
+leaves a directory at the cache path that looks valid.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+CACHE_KEYS = ("rgb_static", "rgb_gripper", "rel_actions", "robot_obs", "scene_obs")
+# vectors are stored as float32 whatever the npz holds (real dumps may be float64)
+FLOAT_KEYS = ("rel_actions", "robot_obs", "scene_obs")
+CACHE_VERSION = 1
+FINGERPRINT_FILE = "fingerprint.json"
+
+
+class CalvinFormatError(ValueError):
+    """A CALVIN-format file is missing something the reader needs (names file and key)."""
+
+
+def load_frame(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
+    """Read `keys` of one per-frame npz; float vectors are cast to float32."""
+    if not path.is_file():
+        raise FileNotFoundError(f"CALVIN frame file not found: {path}")
+    with np.load(path, allow_pickle=False) as npz:
+        out = {}
+        for key in keys:
+            if key not in npz.files:
+                raise CalvinFormatError(f"{path}: missing key {key!r} (has {sorted(npz.files)})")
+            value = npz[key]
+            out[key] = value.astype(np.float32) if key in FLOAT_KEYS else value
+        return out
+
+
+def make_fingerprint(
+    frame_ids: np.ndarray, ep_start_end_ids: np.ndarray, first_file: str, last_file: str
+) -> dict:
+    """What identifies the source split: frame count, segments, first and last file names."""
+    segs = np.ascontiguousarray(ep_start_end_ids, dtype=np.int64)
+    return {
+        "version": CACHE_VERSION,
+        "keys": list(CACHE_KEYS),
+        "n_frames": int(len(frame_ids)),
+        "ep_start_end_ids_sha256": hashlib.sha256(segs.tobytes()).hexdigest(),
+        "ep_start_end_ids": segs.tolist(),
+        "first_file": first_file,
+        "last_file": last_file,
+    }
+
+
+class FrameCache:
+    """Read side of a built cache. Memory maps open lazily, so the object pickles cheaply
+    (DataLoader workers reopen them after unpickling)."""
+
+    def __init__(self, cache_dir: str | Path):
+        self.cache_dir = Path(cache_dir)
+        self.frame_ids = np.load(self.cache_dir / "frame_ids.npy")
+        self._maps: dict[str, np.ndarray] = {}
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_maps"] = {}  # never pickle a memmap (it would copy the whole array)
+        return state
+
+    def array(self, key: str) -> np.ndarray:
+        if key not in self._maps:
+            self._maps[key] = np.load(self.cache_dir / f"{key}.npy", mmap_mode="r")
+        return self._maps[key]
+
+    def rows(self, frame_ids: np.ndarray) -> np.ndarray:
+        frame_ids = np.asarray(frame_ids, dtype=np.int64)
+        rows = np.searchsorted(self.frame_ids, frame_ids)
+        bad = (rows >= len(self.frame_ids)) | (
+            self.frame_ids[np.minimum(rows, len(self.frame_ids) - 1)] != frame_ids
+        )
+        if bad.any():
+            raise KeyError(
+                f"frame ids not in cache {self.cache_dir}: {frame_ids[bad][:5].tolist()}"
+            )
+        return rows
+
+    def gather_rows(self, key: str, rows: np.ndarray) -> np.ndarray:
+        """arr[rows] for any shape of `rows`, reading each needed row once, in sorted order."""
+        rows = np.asarray(rows)
+        uniq, inv = np.unique(rows.ravel(), return_inverse=True)
+        block = np.asarray(self.array(key)[uniq])
+        return block[inv].reshape(rows.shape + block.shape[1:])
+
+    def gather(self, key: str, frame_ids: np.ndarray) -> np.ndarray:
+        return self.gather_rows(key, self.rows(frame_ids))
+
+
+def is_valid_cache(cache_dir: Path, fingerprint: dict) -> bool:
+    """True when `cache_dir` holds a complete cache built from the split `fingerprint` names."""
+    try:
+        with open(cache_dir / FINGERPRINT_FILE) as f:
+            stored = json.load(f)
+        if stored.get("source") != fingerprint:
+            return False
+        n = fingerprint["n_frames"]
+        ids = np.load(cache_dir / "frame_ids.npy", mmap_mode="r")
+        if ids.shape != (n,):
+            return False
+        for key in CACHE_KEYS:
+            arr = np.load(cache_dir / f"{key}.npy", mmap_mode="r")  # raises if truncated
+            if arr.shape[0] != n or list(arr.shape[1:]) != stored["shapes"][key]:
+                return False
+        return True
+    except (OSError, ValueError, KeyError, TypeError, json.JSONDecodeError):
+        return False
+
+
+def open_or_build_cache(
+    cache_dir: str | Path,
+    fingerprint: dict,
+    frame_ids: np.ndarray,
+    path_of: Callable[[int], Path],
+    *,
+    progress_every: int = 10_000,
+    workers: int = 4,
+    log: Callable[[str], None] | None = None,
+) -> FrameCache:
+    """Reuse the cache at `cache_dir` if it matches `fingerprint`, else (re)build it.
+
+    Concurrent callers (e.g. DDP ranks) serialise on `<cache_dir>.lock`, so one converts and the
+    others reuse its result.
+    """
+    cache_dir = Path(cache_dir)
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    if is_valid_cache(cache_dir, fingerprint):
+        return FrameCache(cache_dir)
+    try:
+        cache_dir.parent.mkdir(parents=True, exist_ok=True)
+        lock = open(cache_dir.parent / f".{cache_dir.name}.lock", "w")
+    except OSError as e:
+        raise OSError(
+            f"cannot create the CALVIN cache next to {cache_dir} ({e}); set cache_dir to a writable folder"
+        ) from e
+    with lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if is_valid_cache(cache_dir, fingerprint):  # built by another process meanwhile
+            return FrameCache(cache_dir)
+        _remove_stale_temp_dirs(cache_dir)
+        tmp = cache_dir.parent / f".{cache_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        try:
+            _build(
+                tmp,
+                fingerprint,
+                np.asarray(frame_ids, dtype=np.int64),
+                path_of,
+                progress_every,
+                workers,
+                log,
+            )
+            if cache_dir.exists():  # stale or invalid: move it aside first (rename is atomic)
+                trash = cache_dir.parent / f".{cache_dir.name}.old-{uuid.uuid4().hex[:8]}"
+                os.rename(cache_dir, trash)
+                shutil.rmtree(trash, ignore_errors=True)
+            os.rename(tmp, cache_dir)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)  # no-op after a successful rename
+    return FrameCache(cache_dir)
+
+
+def _remove_stale_temp_dirs(cache_dir: Path) -> None:
+    """Delete temp dirs of builds whose process is gone (killed before it could clean up)."""
+    for tmp in cache_dir.parent.glob(f".{cache_dir.name}.tmp-*"):
+        try:
+            pid = int(tmp.name.rsplit(".tmp-", 1)[1].split("-")[0])
+            os.kill(pid, 0)  # raises if no such process
+        except ProcessLookupError:
+            shutil.rmtree(tmp, ignore_errors=True)
+        except (ValueError, PermissionError, IndexError):
+            pass
+
+
+def _build(
+    tmp: Path,
+    fingerprint: dict,
+    frame_ids: np.ndarray,
+    path_of: Callable[[int], Path],
+    progress_every: int,
+    workers: int,
+    log: Callable[[str], None],
+) -> None:
+    tmp.mkdir(parents=True)
+    n = len(frame_ids)
+    first = load_frame(path_of(int(frame_ids[0])), CACHE_KEYS)
+    shapes = {k: list(v.shape) for k, v in first.items()}
+    per_frame = sum(v.nbytes for v in first.values())
+    log(f"[calvin cache] converting {n} frames ({per_frame * n / 2**30:.2f} GiB) into {tmp.parent}")
+    maps = {
+        k: np.lib.format.open_memmap(
+            tmp / f"{k}.npy", mode="w+", dtype=v.dtype, shape=(n, *v.shape)
+        )
+        for k, v in first.items()
+    }
+
+    def read(i: int) -> tuple[int, dict[str, np.ndarray]]:
+        return i, load_frame(path_of(int(frame_ids[i])), CACHE_KEYS)
+
+    t0 = time.monotonic()
+    chunk = max(64, workers * 16)
+    with ThreadPoolExecutor(max(1, workers)) as pool:  # zlib and file reads release the GIL
+        for lo in range(0, n, chunk):
+            for i, frame in pool.map(read, range(lo, min(n, lo + chunk))):
+                for k, v in frame.items():
+                    if list(v.shape) != shapes[k]:
+                        raise CalvinFormatError(
+                            f"{path_of(int(frame_ids[i]))}: key {k!r} has shape {v.shape}, "
+                            f"first frame has {tuple(shapes[k])}"
+                        )
+                    maps[k][i] = v
+                done = i + 1
+                if done % progress_every == 0 or done == n:
+                    rate = done / max(time.monotonic() - t0, 1e-9)
+                    log(f"[calvin cache] {done}/{n} frames ({rate:.0f} frames/s)")
+    for m in maps.values():
+        m.flush()
+    del maps
+    np.save(tmp / "frame_ids.npy", frame_ids)
+    with open(tmp / FINGERPRINT_FILE, "w") as f:  # last: marks the build complete
+        json.dump({"source": fingerprint, "shapes": shapes}, f)
+        f.flush()
+        os.fsync(f.fileno())

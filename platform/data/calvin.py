@@ -1,0 +1,429 @@
+"""Reader of CALVIN-format splits (official task_D_D / ABC / ABCD / debug, and our collector's).
+
+Format (digest calvin.md 1.1-1.4): `<root>/<split>/episode_XXXXXXX.npz` holds ONE FRAME each;
+`ep_start_end_ids.npy` lists contiguous segments as inclusive [start, end] frame ids (ids need
+not start at 0, and segments can have gaps); `lang_annotations/auto_lang_ann.npy` is a pickled
+dict with `language.ann`, `language.task` and `info.indx` (inclusive (start, end));
+`scene_info.npy` ({scene: [first, last]}) is optional; `statistics.yaml` holds normalisation
+entries in Hydra `_target_` style.
+
+A window starting at frame t (shapes: T = action_chunk, v = foresight):
+    obs      frame t                      rgb_static, rgb_gripper, robot_obs
+    actions  rel_actions[t : t+T]         needs t + T - 1 <= segment end
+    future   frame min(t + v, seg_end)    MGF target
+    goal     frame min(t + j, seg_end)    j from goal_sampling (paper or authors mode)
+A language window starts anywhere in [ann_start, ann_end - T + 1]; its goal and future may
+run past the annotation up to the segment end, as in the authors' loader.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import re
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from . import keys as K
+from .cache import CalvinFormatError, FrameCache, load_frame, make_fingerprint, open_or_build_cache
+from .goal_sampling import GOAL_OFFSET_MODES, goal_frames, goal_offsets
+
+__all__ = ["CalvinDataConfig", "CalvinDataset", "CalvinFormatError", "parse_statistics"]
+
+# scene_obs block slots [6:12], [12:18], [18:24] follow each scene YAML's object order (calvin.md
+# 1.2): A lists pink, blue, red and C lists blue, red, pink. Source slot of red, blue, pink:
+_BLOCK_ORDER = {"calvin_scene_A": (2, 1, 0), "calvin_scene_C": (1, 0, 2)}
+
+
+@dataclass
+class CalvinDataConfig:
+    """Where a CALVIN-format split lives and how windows are cut from it."""
+
+    path: str = ""  # split root that contains `training/` and `validation/`
+    split: str = "training"  # sub-folder of `path` to read
+    action_chunk: int = 10  # T, actions per window (paper: 10)
+    foresight: int = 3  # v, frames ahead of t for the MGF target (paper: 3)
+    goal_p: float = 0.1  # geometric p of the goal offset (paper: 0.1)
+    goal_min: int = 20  # goal offset bounds j in [goal_min, goal_max] (paper: [20, 50])
+    goal_max: int = 50
+    goal_offset_mode: str = "paper"  # "paper": j from t; "authors": T + 1 + geometric, 31-60
+    lang_folder: str = "lang_annotations"  # or e.g. "lang_clip_resnet50"; "" = no language
+    lang_required: bool = True  # False: a missing auto_lang_ann.npy means zero annotations
+    use_cache: bool = True  # read from the memory-mapped cache (False: one npz per frame)
+    cache_dir: str = ""  # "" = <path>/.cache_<split>
+    cache_progress_every: int = 10_000  # print conversion progress every N frames
+    cache_workers: int = 4  # reader threads for the one-time conversion
+
+    def __post_init__(self) -> None:
+        modes = GOAL_OFFSET_MODES
+        checks = (  # (field, condition, requirement); evaluated in order, first failure raises
+            ("path", lambda: isinstance(self.path, str), "must be a str"),
+            ("split", lambda: isinstance(self.split, str) and self.split, "must be a non-empty str"),
+            ("action_chunk", lambda: _is_int(self.action_chunk) and self.action_chunk >= 1, "must be an int >= 1"),
+            ("foresight", lambda: _is_int(self.foresight) and self.foresight >= 0, "must be an int >= 0"),
+            ("goal_p", lambda: _is_num(self.goal_p) and 0.0 < self.goal_p <= 1.0, "must be in (0, 1]"),
+            ("goal_min", lambda: _is_int(self.goal_min) and self.goal_min >= 1, "must be an int >= 1"),
+            ("goal_max", lambda: _is_int(self.goal_max) and self.goal_max >= self.goal_min, "must be an int >= goal_min"),
+            ("goal_offset_mode", lambda: self.goal_offset_mode in modes, f"must be one of {modes}"),
+            ("goal_max", lambda: self.goal_offset_mode != "authors" or self.goal_max > self.goal_min, "must exceed goal_min in 'authors' mode"),
+            ("lang_folder", lambda: isinstance(self.lang_folder, str), "must be a str"),
+            ("lang_required", lambda: isinstance(self.lang_required, bool), "must be a bool"),
+            ("use_cache", lambda: isinstance(self.use_cache, bool), "must be a bool"),
+            ("cache_dir", lambda: isinstance(self.cache_dir, str), "must be a str"),
+            ("cache_progress_every", lambda: _is_int(self.cache_progress_every) and self.cache_progress_every >= 1, "must be an int >= 1"),
+            ("cache_workers", lambda: _is_int(self.cache_workers) and self.cache_workers >= 1, "must be an int >= 1"),
+        )  # fmt: skip
+        for field, ok, why in checks:
+            if not ok():
+                raise ValueError(f"CalvinDataConfig.{field} {why}, got {getattr(self, field)!r}")
+
+
+class CalvinDataset:
+    """Windows of one CALVIN-format split, as Sample dicts (keys.py).
+
+    `sample(t, rng)` returns one window; `sample_batch(ts, rng)` returns stacked arrays, gathered
+    from the memory-mapped cache (`use_cache`) or read from the npz files (naive path).
+    """
+
+    def __init__(self, cfg: CalvinDataConfig):
+        if not cfg.path:
+            raise ValueError(
+                "CalvinDataConfig.path is empty: set it to the split root (containing training/)"
+            )
+        self.cfg = cfg
+        self.split_dir = Path(cfg.path) / cfg.split
+        if not self.split_dir.is_dir():
+            raise FileNotFoundError(f"CALVIN split folder not found: {self.split_dir}")
+        self.segments = _load_segments(self.split_dir / "ep_start_end_ids.npy")
+        self._starts, self._ends = self.segments[:, 0], self.segments[:, 1]
+        self.frame_ids = np.concatenate(
+            [np.arange(s, e + 1, dtype=np.int64) for s, e in self.segments]
+        )
+        self._prefix, self._digits = _naming_pattern(self.split_dir)
+        for fid in (self.frame_ids[0], self.frame_ids[-1]):
+            if not self.frame_path(int(fid)).is_file():
+                raise FileNotFoundError(f"CALVIN frame file not found: {self.frame_path(int(fid))}")
+        T = cfg.action_chunk
+        n_win = np.maximum(0, self._ends - self._starts + 2 - T)  # starts s .. e - T + 1
+        self._win_cum = np.concatenate([[0], np.cumsum(n_win)]).astype(np.int64)
+        self._load_lang()
+        self.scene_info = _load_scene_info(self.split_dir / "scene_info.npy")
+        self._stats = parse_statistics(self.split_dir / "statistics.yaml")
+        self._cache: FrameCache | None = None
+        if cfg.use_cache:
+            cache_dir = (
+                Path(cfg.cache_dir) if cfg.cache_dir else Path(cfg.path) / f".cache_{cfg.split}"
+            )
+            fp = make_fingerprint(
+                self.frame_ids,
+                self.segments,
+                self.frame_path(int(self.frame_ids[0])).name,
+                self.frame_path(int(self.frame_ids[-1])).name,
+            )
+            self._cache = open_or_build_cache(
+                cache_dir,
+                fp,
+                self.frame_ids,
+                self.frame_path,
+                progress_every=cfg.cache_progress_every,
+                workers=cfg.cache_workers,
+            )
+
+    # ---- index ---------------------------------------------------------------------------
+    @property
+    def len_vis(self) -> int:
+        """Number of valid window starts over all segments."""
+        return int(self._win_cum[-1])
+
+    @property
+    def len_lang(self) -> int:
+        """Number of usable language annotations."""
+        return len(self.lang_text)
+
+    def __len__(self) -> int:
+        return self.len_vis
+
+    def frame_path(self, frame_id: int) -> Path:
+        return self.split_dir / f"{self._prefix}{frame_id:0{self._digits}d}.npz"
+
+    def vis_start(self, index: np.ndarray | int) -> np.ndarray:
+        """Frame id of the index-th valid window start (0 <= index < len_vis), vectorised."""
+        index = np.asarray(index, dtype=np.int64)
+        if np.any((index < 0) | (index >= self.len_vis)):
+            raise IndexError(f"vis index out of range [0, {self.len_vis})")
+        seg = np.searchsorted(self._win_cum, index, side="right") - 1
+        return self._starts[seg] + (index - self._win_cum[seg])
+
+    def segment_end(self, frame_ids: np.ndarray | int) -> np.ndarray:
+        """Inclusive end of the segment containing each frame id; KeyError outside segments."""
+        f = np.asarray(frame_ids, dtype=np.int64)
+        seg = np.searchsorted(self._starts, f, side="right") - 1
+        ok = (seg >= 0) & (f <= self._ends[np.maximum(seg, 0)])
+        if not np.all(ok):
+            raise KeyError(
+                f"frame ids outside every segment of {self.split_dir}: {np.atleast_1d(f[~ok])[:5].tolist()}"
+            )
+        return self._ends[seg]
+
+    def scene_of(self, frame_id: int) -> str | None:
+        """Scene name from scene_info.npy (None if the file is absent or no range matches)."""
+        for name, (lo, hi) in self.scene_info.items():
+            if lo <= frame_id <= hi:
+                return name
+        return None
+
+    def statistics(self) -> dict:
+        """{"robot_obs": {"mean", "std"}, ["scene_obs": ...], "act_min_bound", "act_max_bound"}."""
+        return copy.deepcopy(self._stats)
+
+    # ---- samples -------------------------------------------------------------------------
+    def sample(
+        self, frame_id: int, rng: np.random.Generator, lang_index: int | None = None
+    ) -> dict:
+        """One Sample dict for the window starting at `frame_id` (see module docstring)."""
+        lang = None if lang_index is None else np.array([lang_index])
+        batch = self.sample_batch(np.array([frame_id]), rng, lang)
+        out = {k: batch[k][0] for k in K.ALL}
+        out[K.FRAME_ID] = int(out[K.FRAME_ID])
+        out[K.HAS_LANG] = bool(out[K.HAS_LANG])
+        out[K.LANG_TEXT] = str(out[K.LANG_TEXT])
+        return out
+
+    def sample_batch(
+        self,
+        frame_ids: np.ndarray,
+        rng: np.random.Generator,
+        lang_indices: np.ndarray | None = None,
+    ) -> dict:
+        """Stacked Samples: images (B, H, W, 3) uint8, ACTIONS (B, T, 7), ROBOT_OBS (B, 15),
+        LANG_TEXT list[str], HAS_LANG (B,) bool, FRAME_ID (B,) int64."""
+        cfg, T = self.cfg, self.cfg.action_chunk
+        t = np.asarray(frame_ids, dtype=np.int64).ravel()
+        seg_end = self.segment_end(t)
+        if np.any(t + T - 1 > seg_end):
+            bad = t[t + T - 1 > seg_end][:5].tolist()
+            raise ValueError(f"windows starting at {bad} leave the segment before {T} actions")
+        if lang_indices is not None:
+            li = np.asarray(lang_indices, dtype=np.int64).ravel()
+            if li.shape != t.shape or np.any((li < 0) | (li >= self.len_lang)):
+                raise IndexError(f"lang_indices must be {t.shape[0]} ints in [0, {self.len_lang})")
+            outside = (t < self.lang_start[li]) | (t > self.lang_last_start[li])
+            if outside.any():
+                raise ValueError(
+                    f"window starts {t[outside][:5].tolist()} are outside their annotation's start range"
+                )
+        offsets = goal_offsets(
+            rng,
+            len(t),
+            mode=cfg.goal_offset_mode,
+            p=cfg.goal_p,
+            low=cfg.goal_min,
+            high=cfg.goal_max,
+            action_chunk=T,
+        )
+        goal = goal_frames(t, offsets, seg_end)
+        future = np.minimum(t + cfg.foresight, seg_end)
+        act_ids = t[:, None] + np.arange(T)
+        B = len(t)
+        static = self._read("rgb_static", np.concatenate([t, goal, future]))
+        gripper = self._read("rgb_gripper", np.concatenate([t, future]))
+        out = {
+            K.RGB_STATIC: static[:B],
+            K.RGB_GRIPPER: gripper[:B],
+            K.ROBOT_OBS: self._read("robot_obs", t),
+            K.ACTIONS: self._read("rel_actions", act_ids),
+            K.GOAL_RGB_STATIC: static[B : 2 * B],
+            K.FUTURE_RGB_STATIC: static[2 * B :],
+            K.FUTURE_RGB_GRIPPER: gripper[B:],
+            K.FRAME_ID: t.copy(),
+        }
+        if lang_indices is None:
+            out[K.LANG_TEXT] = [""] * B
+            out[K.HAS_LANG] = np.zeros(B, dtype=bool)
+        else:
+            out[K.LANG_TEXT] = [self.lang_text[i] for i in li]
+            out[K.HAS_LANG] = np.ones(B, dtype=bool)
+        return out
+
+    def scene_obs(self, frame_ids: np.ndarray, canonical_block_order: bool = True) -> np.ndarray:
+        """(N, 24) float32 scene_obs; with canonical_block_order, block slots are reordered to
+        red, blue, pink for scenes A and C (by scene_info.npy), as scenes B and D already are."""
+        f = np.asarray(frame_ids, dtype=np.int64)
+        obs = self._read("scene_obs", f).copy()
+        if canonical_block_order:
+            for i, fid in enumerate(f.ravel()):
+                order = _BLOCK_ORDER.get(self.scene_of(int(fid)) or "")
+                if order:
+                    blocks = obs.reshape(-1, 24)[i, 6:24].reshape(3, 6)
+                    obs.reshape(-1, 24)[i, 6:24] = blocks[list(order)].ravel()
+        return obs
+
+    def lang_embeddings(self) -> np.ndarray:
+        """(N_lang, 1, D) `language.emb` of the usable annotations (loaded on demand)."""
+        ann = np.load(self._lang_path, allow_pickle=True).item()
+        return np.asarray(ann["language"]["emb"])[self._lang_rows]
+
+    # ---- storage -------------------------------------------------------------------------
+    def _read(self, key: str, frame_ids: np.ndarray) -> np.ndarray:
+        """Values of `key` for an array of frame ids of any shape: (*ids.shape, *value.shape)."""
+        if self._cache is not None:
+            return self._cache.gather(key, frame_ids)
+        # naive path: one npz per distinct frame, as CALVIN's own DiskDataset does
+        ids = np.asarray(frame_ids, dtype=np.int64)
+        uniq, inv = np.unique(ids.ravel(), return_inverse=True)
+        if uniq.size == 0:  # empty batch: still give the right trailing shape and dtype
+            first = load_frame(self.frame_path(int(self.frame_ids[0])), (key,))[key]
+            return np.empty(ids.shape + first.shape, dtype=first.dtype)
+        values = np.stack([load_frame(self.frame_path(int(f)), (key,))[key] for f in uniq])
+        return values[inv].reshape(ids.shape + values.shape[1:])
+
+    def _load_lang(self) -> None:
+        T = self.cfg.action_chunk
+        self.lang_text: list[str] = []
+        self.lang_task: list[str] = []
+        starts, last_starts, rows = [], [], []
+        self._lang_path = self.split_dir / self.cfg.lang_folder / "auto_lang_ann.npy"
+        self.lang_dropped = 0
+        if self.cfg.lang_folder and (self._lang_path.is_file() or self.cfg.lang_required):
+            ann = _load_lang_file(self._lang_path)
+            texts, tasks, indx = (
+                ann["language"]["ann"],
+                ann["language"]["task"],
+                ann["info"]["indx"],
+            )
+            if not (len(texts) == len(tasks) == len(indx)):
+                raise CalvinFormatError(
+                    f"{self._lang_path}: language.ann ({len(texts)}), language.task ({len(tasks)}) and info.indx ({len(indx)}) differ in length"
+                )
+            for row, ((s, e), text, task) in enumerate(zip(indx, texts, tasks, strict=True)):
+                s, e = int(s), int(e)
+                try:
+                    seg_end = int(self.segment_end(s))
+                except KeyError:
+                    self.lang_dropped += 1
+                    continue
+                last = min(e, seg_end) - T + 1
+                if last < s:  # annotation too short for one action chunk
+                    self.lang_dropped += 1
+                    continue
+                starts.append(s)
+                last_starts.append(last)
+                rows.append(row)
+                self.lang_text.append(str(text))
+                self.lang_task.append(str(task))
+        if self.lang_dropped:
+            warnings.warn(
+                f"{self._lang_path}: dropped {self.lang_dropped} annotations outside a segment "
+                f"or shorter than action_chunk={T}",
+                stacklevel=3,
+            )
+        self.lang_start = np.asarray(starts, dtype=np.int64)
+        self.lang_last_start = np.asarray(last_starts, dtype=np.int64)
+        self._lang_rows = np.asarray(rows, dtype=np.int64)
+
+    def __repr__(self) -> str:
+        return (
+            f"CalvinDataset({self.split_dir}, frames={len(self.frame_ids)}, segments={len(self.segments)}, "
+            f"len_vis={self.len_vis}, len_lang={self.len_lang}, cache={self._cache is not None})"
+        )
+
+
+# ---- file parsers ------------------------------------------------------------------------
+def parse_statistics(path: Path) -> dict:
+    """statistics.yaml -> plain lists; accepts act_*_bound and action_*_bound spellings."""
+    if not path.is_file():
+        raise FileNotFoundError(f"CALVIN statistics file not found: {path}")
+    with open(path) as f:
+        data = yaml.safe_load(f) or {}
+    if not isinstance(data, dict):
+        raise CalvinFormatError(f"{path}: expected a mapping at top level")
+    out: dict = {}
+    for key in ("robot_obs", "scene_obs"):
+        if key not in data:
+            if key == "robot_obs":
+                raise CalvinFormatError(f"{path}: missing key 'robot_obs'")
+            continue
+        entries = data[key] if isinstance(data[key], list) else [data[key]]
+        norm = next(
+            (e for e in entries if isinstance(e, dict) and "mean" in e and "std" in e), None
+        )
+        if norm is None:
+            raise CalvinFormatError(f"{path}: key {key!r} has no entry with 'mean' and 'std'")
+        out[key] = {
+            "mean": [float(x) for x in norm["mean"]],
+            "std": [float(x) for x in norm["std"]],
+        }
+    for lo, hi in (("act_min_bound", "act_max_bound"), ("action_min_bound", "action_max_bound")):
+        if lo in data and hi in data:
+            out["act_min_bound"] = [float(x) for x in data[lo]]
+            out["act_max_bound"] = [float(x) for x in data[hi]]
+            break
+    else:
+        raise CalvinFormatError(
+            f"{path}: missing keys 'act_min_bound'/'act_max_bound' (or 'action_min_bound'/'action_max_bound')"
+        )
+    return out
+
+
+def _load_segments(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise FileNotFoundError(f"CALVIN segment file not found: {path}")
+    segs = np.asarray(np.load(path), dtype=np.int64).reshape(-1, 2)
+    if len(segs) == 0:
+        raise CalvinFormatError(f"{path}: no segments")
+    segs = segs[np.argsort(segs[:, 0], kind="stable")]
+    if np.any(segs[:, 1] < segs[:, 0]) or np.any(segs[1:, 0] <= segs[:-1, 1]):
+        raise CalvinFormatError(
+            f"{path}: segments must be inclusive [start, end] and must not overlap"
+        )
+    return segs
+
+
+def _naming_pattern(split_dir: Path) -> tuple[str, int]:
+    """(prefix, n_digits) of the per-frame files, from the first `<prefix><digits>.npz` seen."""
+    pattern = re.compile(r"^(\D*)(\d+)\.npz$")
+    with os.scandir(split_dir) as it:
+        for entry in it:
+            m = pattern.match(entry.name)
+            if m:
+                return m.group(1), len(m.group(2))
+    raise FileNotFoundError(f"no per-frame files like episode_0000000.npz in {split_dir}")
+
+
+def _load_lang_file(path: Path) -> dict:
+    if not path.is_file():
+        raise FileNotFoundError(f"CALVIN language annotation file not found: {path}")
+    ann = np.load(path, allow_pickle=True)
+    ann = (
+        ann.item()
+        if isinstance(ann, np.ndarray) and ann.dtype == object and ann.shape == ()
+        else ann
+    )
+    if not isinstance(ann, dict):
+        raise CalvinFormatError(f"{path}: expected a pickled dict")
+    for outer, inner in (("language", "ann"), ("language", "task"), ("info", "indx")):
+        if outer not in ann or inner not in ann[outer]:
+            raise CalvinFormatError(f"{path}: missing key '{outer}.{inner}'")
+    return ann
+
+
+def _load_scene_info(path: Path) -> dict[str, tuple[int, int]]:
+    if not path.is_file():
+        return {}  # optional (validation folders of the official splits lack it)
+    info = np.load(path, allow_pickle=True)
+    info = info.item() if isinstance(info, np.ndarray) and info.shape == () else info
+    if not isinstance(info, dict):
+        raise CalvinFormatError(f"{path}: expected a pickled dict {{scene: [first, last]}}")
+    return {str(k): (int(v[0]), int(v[1])) for k, v in info.items()}
+
+
+def _is_int(x: object) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_num(x: object) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)

@@ -38,7 +38,7 @@ def generate_chains(num_chains: int, chain_length: int, seed: int) -> list[Chain
             options = [
                 t for t in T.TASKS
                 if T.is_applicable(t, state)
-                and (not seq or T.TASK_CATEGORIES[t] != T.TASK_CATEGORIES[seq[-1]])
+                and (not seq or T.TASK_SPECS[t].category != T.TASK_SPECS[seq[-1]].category)
             ]
             if not options:
                 raise RuntimeError(f"chain {i}: no applicable task after {seq} from {start}")

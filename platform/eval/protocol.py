@@ -131,7 +131,8 @@ def run_chains(
             for w, o in obs_new.items():
                 slots[w].obs = o
         for w in finished:
-            done[slots[w].chain.index] = slots.pop(w)
+            slot = slots.pop(w)
+            done[slot.chain.index] = slot
         idle = [w for w in range(n_workers) if w not in slots]
         if idle and queue:
             assign(idle)

@@ -45,9 +45,8 @@ class ChainWorker:
             action = action.copy()
             action[:6] = np.clip(action[:6], -1.0, 1.0)
             action[6] = 1.0 if action[6] >= 0 else -1.0  # the env takes a binary gripper
-            self.obs, _ = self.env.step(action)
+            self.obs, info = self.env.step(action)
             steps += 1
-            info = self.env.get_info()
             if self.oracle.get_task_info_for_set(self.start_info, info, {self.task}):
                 success = True
                 break
@@ -70,19 +69,20 @@ class WorkerPool:
     """
 
     def __init__(self, make: Callable[[], Any], n: int, use_ray: bool, worker_cpus: float = 0.0,
-                 max_restarts: int = 3) -> None:
+                 max_restarts: int = 3, worker_cls: type = ChainWorker) -> None:
         self.use_ray = use_ray
+        self.worker_cls = worker_cls
         self.restarts_left = max_restarts
         self.restarts = 0
         if use_ray:
             import ray
 
-            self._actor_cls = ray.remote(num_cpus=worker_cpus, max_restarts=0)(ChainWorker)
+            self._actor_cls = ray.remote(num_cpus=worker_cpus, max_restarts=0)(worker_cls)
         self._make = make
         self.workers = [self._new() for _ in range(n)]
 
     def _new(self):
-        return self._actor_cls.remote(*self._make()) if self.use_ray else ChainWorker(*self._make())
+        return self._actor_cls.remote(*self._make()) if self.use_ray else self.worker_cls(*self._make())
 
     def call(self, calls: list[tuple[int, str, tuple]]) -> tuple[dict[int, Any], list[int]]:
         """Run `(worker, method, args)` calls in parallel; return results and restarted workers."""

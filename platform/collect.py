@@ -18,25 +18,27 @@ from pathlib import Path
 from platform.config import ConfigError, ExperimentConfig, finalize, load_config, to_dict
 
 DONE = "COLLECTED.json"
-PART_STRIDE = 10_000_000  # frame ids of part i start at i * PART_STRIDE
 
 
-def _embed_text_fn():
+def _embed_text_fn(cfg: ExperimentConfig):
     """The offline text encoder's embeddings for `auto_lang_ann.npy` (`language.emb`)."""
-    from models.encoders.text import embed_sentences
+    from models.encoders.text import HashedTextEncoder
 
-    return embed_sentences
+    enc = cfg.model.encoder
+    encoder = HashedTextEncoder(dim=enc.lang_dim, n_buckets=enc.lang_buckets)
+    return lambda texts: encoder(list(texts)).numpy()
 
 
 def _collect_split(split_dir: Path, cfg: ExperimentConfig, n_frames: int, seed: int, parallel: bool) -> dict:
-    from platform.envs.playtable.collector import collect_part, finalize_split
+    from platform.envs.playtable.collector import collect_part, finalize_split, part_stride
 
     coll = cfg.data.collect
     n_parts = max(1, coll.parts)
-    sizes = [n_frames // n_parts + (1 if i < n_frames % n_parts else 0) for i in range(n_parts)]
-    args = [(split_dir, cfg.env, seed * 1000 + i, sizes[i], i * PART_STRIDE) for i in range(n_parts)]
+    stride = part_stride(n_frames, n_parts)  # part i writes frame ids [i * stride, ...)
+    args = [(split_dir, cfg.env, seed * 1000 + i, min(stride, n_frames - i * stride), i * stride)
+            for i in range(n_parts) if n_frames - i * stride > 0]
     t0 = time.time()
-    if parallel and n_parts > 1:
+    if parallel and len(args) > 1:
         import ray
 
         from platform.cluster import init_ray
@@ -47,7 +49,7 @@ def _collect_split(split_dir: Path, cfg: ExperimentConfig, n_frames: int, seed: 
     else:
         parts = [collect_part(*a) for a in args]
     stats = finalize_split(split_dir, parts, lang_fraction=coll.lang_fraction, seed=seed,
-                           embed_text=_embed_text_fn())
+                           embed_text=_embed_text_fn(cfg))
     stats = dict(stats)
     stats["wall_s"] = time.time() - t0
     stats["frames_per_s_total"] = n_frames / max(stats["wall_s"], 1e-9)

@@ -1,0 +1,92 @@
+"""Specs of the scripted expert (>= 90% per task) and the CALVIN-format play collector."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+from platform.envs.playtable import tasks as T
+from platform.envs.playtable.collector import collect_split
+from platform.envs.playtable.config import PlayTableConfig
+from platform.envs.playtable.env import PlayTableEnv
+from platform.envs.playtable.expert import ScriptedExpert
+
+TRIALS = 10
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = PlayTableEnv(PlayTableConfig(image_size_static=32, image_size_gripper=32))
+    yield e
+    e.close()
+
+
+def _run(env, expert, task, rng):
+    expert.reset(task, rng)
+    n = 0
+    while not expert.done:
+        env.step(expert.act(), render=False)
+        n += 1
+    return n
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", T.TASKS)
+def test_expert_succeeds_90_percent_for_each_task_from_varied_starts(env, task):
+    rng = np.random.default_rng(1000 + T.TASKS.index(task))
+    expert, oracle = ScriptedExpert(env), T.TaskOracle()
+    ok, lengths = 0, []
+    for trial in range(TRIALS):
+        states = [s for s in T.all_initial_states() if T.is_applicable(task, s)]
+        sym = states[int(rng.integers(len(states)))]
+        env.reset(seed=int(rng.integers(2**31)), state={"symbolic": sym}, render=False)
+        if trial % 2:  # start where another task left the robot
+            pre = [t for t in T.TASKS if T.is_applicable(t, sym)
+                   and T.TASK_SPECS[t].category != T.TASK_SPECS[task].category]
+            _run(env, expert, pre[int(rng.integers(len(pre)))], rng)
+        start = env.get_info()
+        lengths.append(_run(env, expert, task, rng))
+        ok += oracle.get_task_info(start, env.get_info()) == {task}
+    assert ok >= 9, (task, ok)
+    assert max(lengths) < 150
+
+
+@pytest.mark.slow
+def test_collector_writes_a_tiny_split_in_calvin_layout(tmp_path):
+    split = tmp_path / "training"
+    res = collect_split(split, PlayTableConfig(image_size_static=48, image_size_gripper=32), n_frames=360,
+                        seed=3, n_parts=2, lang_fraction=0.02)
+    for name in ("ep_start_end_ids.npy", "ep_lens.npy", "scene_info.npy", "statistics.yaml",
+                 "lang_annotations/auto_lang_ann.npy"):
+        assert (split / name).exists(), name
+    files = sorted(split.glob("episode_*.npz"))
+    assert len(files) == 360 and files[0].name == "episode_0000000.npz" and files[-1].name == "episode_0000359.npz"
+    z = np.load(files[7])
+    assert set(z.files) == {"rgb_static", "rgb_gripper", "actions", "rel_actions", "robot_obs", "scene_obs"}
+    assert z["rgb_static"].shape == (48, 48, 3) and z["rgb_static"].dtype == np.uint8
+    assert z["rgb_gripper"].shape == (32, 32, 3) and z["rgb_gripper"].dtype == np.uint8
+    for k, n in (("actions", 7), ("rel_actions", 7), ("robot_obs", 15), ("scene_obs", 24)):
+        assert z[k].shape == (n,) and z[k].dtype == np.float32
+    # actions[t] is the TCP pose of frame t+1 (CALVIN)
+    np.testing.assert_allclose(z["actions"][:6], np.load(files[8])["robot_obs"][:6], atol=1e-6)
+    segs = np.load(split / "ep_start_end_ids.npy")
+    lens = np.load(split / "ep_lens.npy")
+    assert segs.shape[1] == 2 and (segs[:, 1] - segs[:, 0] + 1 == lens).all() and lens.sum() == 360
+    assert segs[0, 0] == 0 and segs[-1, 1] == 359 and (segs[1:, 0] == segs[:-1, 1] + 1).all()
+    assert np.load(split / "scene_info.npy", allow_pickle=True).item() == {"playtable": [0, 359]}
+    ann = np.load(split / "lang_annotations/auto_lang_ann.npy", allow_pickle=True).item()
+    n = len(ann["language"]["ann"])
+    assert n >= 1 and res["n_annotations"] == n and len(ann["language"]["task"]) == n
+    assert ann["language"]["emb"].shape == (n, 1, 384) and ann["info"]["episodes"] == []
+    oracle = T.TaskOracle()
+    for (s, e), task in zip(ann["info"]["indx"], ann["language"]["task"]):
+        assert e - s + 1 <= 64
+        assert any(a <= s and e <= b for a, b in segs), (s, e)
+        so_s = np.load(split / f"episode_{s:07d}.npz")["scene_obs"]
+        so_e = np.load(split / f"episode_{e:07d}.npz")["scene_obs"]
+        assert oracle.get_task_info(T.info_from_scene_obs(so_s), T.info_from_scene_obs(so_e)) == {task}
+    stats = yaml.safe_load((split / "statistics.yaml").read_text())
+    assert stats["robot_obs"][0]["_target_"] == "calvin_agent.utils.transforms.NormalizeVector"
+    assert len(stats["robot_obs"][0]["mean"]) == 15 and len(stats["scene_obs"][0]["std"]) == 24
+    assert len(stats["act_min_bound"]) == 7 and len(stats["act_max_bound"]) == 7

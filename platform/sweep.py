@@ -201,13 +201,16 @@ def validate_params(spec: SweepSpec, base_layers: list, source: str) -> list[tup
     return []
 
 
-def run_trial(config: dict) -> None:
-    """Ray Tune function trainable: train + evaluate one setting for one or more seeds."""
+def run_trial(config: dict, ctx: dict) -> None:
+    """Ray Tune function trainable: train + evaluate one setting for one or more seeds.
+
+    `config` holds the sampled `params` (and `seed` for grid sweeps); `ctx` the sweep's base
+    config layers and directories (passed with `tune.with_parameters`, not searched).
+    """
     from ray import tune
 
     from platform.train import run_experiment
 
-    ctx = config["ctx"]
     params = {k: _plain(v) for k, v in config["params"].items()}
     seeds = [config["seed"]] if "seed" in config else list(ctx["seeds"])
     finals = []
@@ -313,7 +316,8 @@ def _mlflow_key(text: str) -> str:
 # Driver
 
 
-def _tune_callback(tracker, parent_id: str, sweep_dir: Path, base_layers: list, source: str):
+def _tune_callback(tracker, parent_id: str, sweep_dir: Path, base_layers: list, source: str,
+                   seeds: list[int]):
     from ray import tune
 
     from platform.tracking import log_run_record
@@ -337,7 +341,7 @@ def _tune_callback(tracker, parent_id: str, sweep_dir: Path, base_layers: list, 
             if key in self.runs and tracker.run_exists(self.runs[key]):
                 return
             params = {k: _plain(v) for k, v in trial.config["params"].items()}
-            seed = trial.config.get("seed", trial.config["ctx"]["seeds"][0])
+            seed = trial.config.get("seed", seeds[0])
             cfg = trial_config(base_layers, params, seed, source)
             run_id = tracker.start_run(key, parent_run_id=parent_id, tags={"kind": "trial"})
             log_run_record(tracker, run_id, cfg, dump_yaml(cfg))
@@ -372,12 +376,12 @@ def _tune_callback(tracker, parent_id: str, sweep_dir: Path, base_layers: list, 
     return TrialTracker()
 
 
-def _param_space(spec: SweepSpec, ctx: dict):
+def _param_space(spec: SweepSpec):
     from ray import tune
 
     if spec.search.algorithm == "grid":
         params = {k: tune.grid_search(d["grid"]) for k, d in spec.params.items()}
-        return {"params": params, "seed": tune.grid_search(list(spec.search.seeds)), "ctx": ctx}
+        return {"params": params, "seed": tune.grid_search(list(spec.search.seeds))}
     space = {}
     for key, dist in spec.params.items():
         kind, v = next(iter(dist.items()))
@@ -388,7 +392,7 @@ def _param_space(spec: SweepSpec, ctx: dict):
             "loguniform": lambda: tune.loguniform(v[0], v[1]),
             "int": lambda: tune.randint(int(v[0]), int(v[1]) + 1),
         }[kind]()
-    return {"params": space, "ctx": ctx}
+    return {"params": space}
 
 
 def run_sweep(spec: SweepSpec, base_layers: list, source: str, sweep_dir: Path, base_cfg) -> dict:
@@ -427,8 +431,8 @@ def run_sweep(spec: SweepSpec, base_layers: list, source: str, sweep_dir: Path, 
                                       seed=spec.search.sampler_seed)
             num_samples = spec.search.num_samples
         tuner = tune.Tuner(
-            tune.with_resources(run_trial, {"cpu": spec.cpu_per_trial}),
-            param_space=_param_space(spec, ctx),
+            tune.with_resources(tune.with_parameters(run_trial, ctx=ctx), {"cpu": spec.cpu_per_trial}),
+            param_space=_param_space(spec),
             tune_config=tune.TuneConfig(
                 metric=spec.metric.name, mode=spec.metric.mode, search_alg=search_alg,
                 num_samples=num_samples, max_concurrent_trials=max_conc,
@@ -437,7 +441,8 @@ def run_sweep(spec: SweepSpec, base_layers: list, source: str, sweep_dir: Path, 
             run_config=tune.RunConfig(
                 name="tune", storage_path=str(sweep_dir),
                 failure_config=tune.FailureConfig(max_failures=spec.max_failures),
-                callbacks=[_tune_callback(tracker, parent_id, sweep_dir, base_layers, source)],
+                callbacks=[_tune_callback(tracker, parent_id, sweep_dir, base_layers, source,
+                                          list(spec.search.seeds))],
                 verbose=1,
             ),
         )

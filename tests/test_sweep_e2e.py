@@ -1,0 +1,100 @@
+"""The whole vertical slice at toy scale: collect -> Tune trials -> eval actors -> MLflow -> table."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from platform.config import PROJECT_ROOT
+from platform.sweep import load_sweep, main as sweep_main
+
+pytestmark = pytest.mark.slow
+
+TINY = [
+    "env.image_size_static=32", "env.image_size_gripper=32",
+    "model.image_size_static=32", "model.image_size_gripper=32", "model.mgf.image_size=32",
+    "model.mgf.patch_size=8", "model.aug_shift_static=2", "model.aug_shift_gripper=2",
+    "data.collect.frames_train=300", "data.collect.lang_fraction=0.05",
+    "train.max_steps=6", "train.batch_vis=4", "train.batch_lang=2", "train.log_every=3",
+    "train.checkpoint_every=3", "eval.num_chains=2", "eval.max_steps_per_task=20",
+]
+
+
+def _sweep_file(tmp_path):
+    spec = {
+        "name": "tiny_mask",
+        "base": "configs/playtable_smoke.yaml",
+        "metric": {"name": "eval/avg_len", "mode": "max"},
+        "search": {"algorithm": "grid", "seeds": [0]},
+        "params": {"model.mgf.mask_ratio": {"grid": [0.5, 1.0]}},
+    }
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def _args(tmp_path, uri):
+    sets = TINY + [f"data.root={tmp_path / 'data'}", f"output_dir={tmp_path / 'runs'}", f"tracking.uri={uri}"]
+    return [str(_sweep_file(tmp_path))] + [a for s in sets for a in ("--set", s)]
+
+
+def test_dry_run_lists_every_trial_without_running(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "platform.sweep", "sweeps/mgf_mask.yaml", "--dry-run"],
+                         capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "3 trials" in out.stdout and "mask_ratio=0.75" in out.stdout
+
+
+def test_every_shipped_sweep_file_validates():
+    for path in sorted((PROJECT_ROOT / "sweeps").glob("*.yaml")):
+        spec = load_sweep(path)
+        assert spec.params, path
+
+
+def test_sweep_file_with_unknown_param_key_stops_before_running(tmp_path, capsys):
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump({"name": "bad", "base": "configs/playtable_smoke.yaml",
+                                    "params": {"model.mgf.mask_rate": {"grid": [0.5]}}}))
+    assert sweep_main([str(path), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert "params.model.mgf.mask_rate" in err and "model.mgf.mask_ratio" in err
+
+
+def test_sweep_runs_trials_tracks_them_and_resumes(tmp_path, mlflow_uri, ray_local):
+    from mlflow.tracking import MlflowClient
+
+    args = _args(tmp_path, mlflow_uri)
+    assert sweep_main(args) == 0
+    sweep_dir = tmp_path / "runs" / "sweeps" / "tiny_mask"
+    results = json.loads((sweep_dir / "results.json").read_text())
+    assert len(results["rows"]) == 2
+    assert {r["params"]["model.mgf.mask_ratio"] for r in results["rows"]} == {0.5, 1.0}
+    assert "eval/avg_len" in results["rows"][0]["metrics"]
+    table = (sweep_dir / "results.md").read_text().split("Per-task")[0]
+    assert "| mask_ratio=0.5 | 1 |" in table and "| mask_ratio=1 | 1 |" in table
+    assert (sweep_dir / "tiny_mask_eval_avg_len.png").stat().st_size > 1000
+
+    client = MlflowClient(mlflow_uri)
+    exp = client.get_experiment_by_name("mdt")
+    parent_id = (sweep_dir / "mlflow_parent_run_id").read_text().strip()
+    parent = client.get_run(parent_id)
+    assert parent.info.status == "FINISHED"
+    assert {a.path for a in client.list_artifacts(parent_id)} >= {"results.md", "sweep.yaml", "config.yaml"}
+    children = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent_id}'")
+    assert len(children) == 2
+    for child in children:
+        assert child.info.status == "FINISHED"
+        assert child.data.params["model.mgf.mask_ratio"] in ("0.5", "1.0")
+        assert "eval/avg_len" in child.data.metrics and "train/loss" in child.data.metrics
+        assert len(client.get_metric_history(child.info.run_id, "train/loss")) >= 2
+        names = {a.path for a in client.list_artifacts(child.info.run_id)}
+        assert {"config.yaml", "checkpoint"} <= names
+
+    # Re-running resumes: finished trials are not retrained, the parent run is reused.
+    ckpts = sorted(sweep_dir.glob("trials/*/checkpoints/step_*/policy.pt"))
+    mtimes = [p.stat().st_mtime for p in ckpts]
+    assert sweep_main(args) == 0
+    assert [p.stat().st_mtime for p in ckpts] == mtimes
+    assert (sweep_dir / "mlflow_parent_run_id").read_text().strip() == parent_id

@@ -1,0 +1,142 @@
+"""ResNet-18 in plain torch with GroupNorm, pooled to one token per image.
+
+Shapes: images uint8 (B, H, W, 3) or normalised float (B, 3, H, W); output (B, out_dim).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+# CLIP normalisation, as the authors' CALVIN transforms apply to every camera image
+IMAGE_MEAN = (0.48145466, 0.4578275, 0.40821073)
+IMAGE_STD = (0.26862954, 0.26130258, 0.27577711)
+
+
+def preprocess_images(images: torch.Tensor, size: int | None = None) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> normalised float (B, 3, size, size); float (B, 3, H, W) is resized only.
+
+    Resizing happens only when the image size differs from `size`. The result may be in
+    channels-last memory (free permute of HWC data), which the convolutions prefer on CPU.
+    """
+    if images.dtype == torch.uint8:
+        if images.ndim != 4 or images.shape[-1] != 3:
+            raise ValueError(f"uint8 images must be (B, H, W, 3), got {tuple(images.shape)}")
+        std = torch.tensor(IMAGE_STD, device=images.device)
+        mean = torch.tensor(IMAGE_MEAN, device=images.device)
+        # (x / 255 - mean) / std as one multiply-add on the contiguous HWC data
+        x = torch.addcmul(-mean / std, images.float(), 1.0 / (255.0 * std)).permute(0, 3, 1, 2)
+    else:
+        x = images.float()
+        if x.ndim != 4 or x.shape[1] != 3:
+            raise ValueError(f"float images must be (B, 3, H, W), got {tuple(x.shape)}")
+    if size is not None and (x.shape[-2] != size or x.shape[-1] != size):
+        x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+    return x
+
+
+def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
+    """DrQ random shift: replicate-pad by `pad`, crop back at a random integer offset per image.
+
+    images (B, C, H, W) -> (B, C, H, W).
+    """
+    if pad <= 0:
+        return images
+    b, _, h, w = images.shape
+    # replicate-pad is ~4x faster on contiguous NCHW than on channels-last memory
+    padded = F.pad(images.contiguous(), (pad, pad, pad, pad), mode="replicate")
+    offsets = torch.randint(0, 2 * pad + 1, (b, 2)).tolist()
+    # per-image slicing is several times faster on CPU than one gather with index tensors
+    return torch.stack([padded[i, :, y : y + h, x : x + w] for i, (y, x) in enumerate(offsets)])
+
+
+def group_norm(channels: int) -> nn.GroupNorm:
+    """GroupNorm with C // 16 groups (at least 1), the authors' BatchNorm replacement."""
+    return nn.GroupNorm(max(1, channels // 16), channels)
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block (two 3x3 convs) with GroupNorm."""
+
+    def __init__(self, in_ch: int, out_ch: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_ch, out_ch, 3, stride, 1, bias=False)
+        self.norm1 = group_norm(out_ch)
+        self.conv2 = nn.Conv2d(out_ch, out_ch, 3, 1, 1, bias=False)
+        self.norm2 = group_norm(out_ch)
+        self.down: nn.Module = nn.Identity()
+        if stride != 1 or in_ch != out_ch:
+            self.down = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), group_norm(out_ch))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, C_in, H, W) -> (B, C_out, H / stride, W / stride)."""
+        y = F.relu(self.norm1(self.conv1(x)), inplace=True)
+        y = self.norm2(self.conv2(y))
+        return F.relu(y + self.down(x), inplace=True)
+
+
+class SpatialSoftmax(nn.Module):
+    """Per-channel spatial softmax -> expected (x, y) keypoint per channel (Levine et al.)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, W) -> (B, 2C) expected image coordinates in [-1, 1]."""
+        b, c, h, w = x.shape
+        attn = torch.softmax(x.flatten(2), dim=-1).view(b, c, h, w)
+        ys = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=x.dtype)
+        xs = torch.linspace(-1.0, 1.0, w, device=x.device, dtype=x.dtype)
+        ex = (attn.sum(2) * xs).sum(-1)
+        ey = (attn.sum(3) * ys).sum(-1)
+        return torch.cat([ex, ey], dim=1)
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 (GroupNorm, no pretrained weights) -> pooled -> Linear: one token per image."""
+
+    def __init__(
+        self,
+        out_dim: int = 512,
+        base_width: int = 64,
+        pooling: str = "spatial_softmax",
+        image_size: int | None = None,
+    ) -> None:
+        super().__init__()
+        if pooling not in ("spatial_softmax", "avg"):
+            raise ValueError(f"pooling must be 'spatial_softmax' or 'avg', got {pooling!r}")
+        self.image_size = image_size
+        w = base_width
+        self.stem = nn.Sequential(
+            nn.Conv2d(3, w, 7, 2, 3, bias=False), group_norm(w), nn.ReLU(inplace=True),
+            nn.MaxPool2d(3, 2, 1),
+        )
+        widths = (w, 2 * w, 4 * w, 8 * w)
+        layers, in_ch = [], w
+        for i, ch in enumerate(widths):
+            stride = 1 if i == 0 else 2
+            layers += [BasicBlock(in_ch, ch, stride), BasicBlock(ch, ch, 1)]
+            in_ch = ch
+        self.layers = nn.Sequential(*layers)
+        # paper: spatial softmax (2 coordinates per channel); authors' code: global average pool
+        self.pool: nn.Module = SpatialSoftmax() if pooling == "spatial_softmax" else nn.Sequential(
+            nn.AdaptiveAvgPool2d(1), nn.Flatten(1)
+        )
+        feat = 2 * in_ch if pooling == "spatial_softmax" else in_ch
+        self.head = nn.Linear(feat, out_dim)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        for m in self.modules():
+            # zero the last norm of each residual branch so blocks start as identity (stabler)
+            if isinstance(m, BasicBlock):
+                nn.init.zeros_(m.norm2.weight)
+        # channels-last weights and activations: faster mkldnn convolutions on CPU
+        self.to(memory_format=torch.channels_last)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 (B, H, W, 3) or float (B, 3, H, W) -> (B, out_dim)."""
+        x = preprocess_images(images, self.image_size) if images.dtype == torch.uint8 else images
+        x = x.contiguous(memory_format=torch.channels_last)
+        return self.head(self.pool(self.layers(self.stem(x))))
+
+
+__all__ = ["IMAGE_MEAN", "IMAGE_STD", "preprocess_images", "random_shift", "ResNet18"]

@@ -1,0 +1,258 @@
+"""MDTPolicy: the Multimodal Diffusion Transformer behind the platform's Policy interface.
+
+Shapes: B batch, T action chunk (10), A action dim (7), N encoder tokens, D model width.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from models.diffusion.edm import edm_denoise, edm_loss
+from models.diffusion.noise import sample_log_logistic
+from models.diffusion.sampling import exponential_sigmas, sample_ddim
+from models.encoders.goal import GoalImageEncoder
+from models.encoders.resnet import ResNet18, preprocess_images, random_shift
+from models.encoders.text import HashedTextEncoder
+from models.mdt.cla import CLAHead
+from models.mdt.config import MDTConfig
+from models.mdt.mgf import MGFHead
+from models.mdt.transformer import MDTTransformer
+from models.policy import Goal, Observation, PlayBatch, Policy, TrainBatch
+
+
+def _cat_obs(observations: list[Observation]) -> Observation:
+    """Concatenate observations along the batch (GroupNorm is per sample, so this is exact)."""
+    if len(observations) == 1:
+        return observations[0]
+    robot = [o.robot_obs for o in observations]
+    return Observation(
+        rgb_static=torch.cat([o.rgb_static for o in observations]),
+        rgb_gripper=torch.cat([o.rgb_gripper for o in observations]),
+        robot_obs=None if any(r is None for r in robot) else torch.cat(robot),
+    )
+
+
+class MDTPolicy(Policy):
+    """MDT: ResNet state tokens + goal token -> transformer encoder -> adaLN diffusion decoder."""
+
+    def __init__(self, cfg: MDTConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        e, t = cfg.encoder, cfg.transformer
+        self.static_encoder = ResNet18(t.dim, e.resnet_base_width, e.pooling)
+        self.gripper_encoder = ResNet18(t.dim, e.resnet_base_width, e.pooling)
+        self.goal_encoder = (
+            GoalImageEncoder(e.goal_dim, e.resnet_base_width, e.pooling) if e.goal_encoder == "resnet" else None
+        )
+        # a proprio token is a deviation from the paper (see MDTConfig.use_proprio)
+        self.proprio_encoder = nn.Linear(cfg.proprio_dim, t.dim) if cfg.use_proprio else None
+        self.text_encoder = HashedTextEncoder(e.lang_dim, e.lang_buckets)
+        self.transformer = MDTTransformer(
+            action_dim=cfg.action_dim, action_chunk=cfg.action_chunk,
+            n_obs_tokens=cfg.n_encoder_tokens - 1,
+            goal_dim=e.goal_dim if self.goal_encoder is not None else t.dim, lang_dim=e.lang_dim,
+            dim=t.dim, n_heads=t.n_heads, n_enc_layers=t.n_enc_layers, n_dec_layers=t.n_dec_layers,
+            mlp_ratio=t.mlp_ratio, attn_dropout=t.attn_dropout, resid_dropout=t.resid_dropout,
+            mlp_dropout=t.mlp_dropout, embed_dropout=t.embed_dropout,
+            causal_cross_attention=t.causal_cross_attention, action_pos_emb=t.action_pos_emb,
+            adaln_zero_init=t.adaln_zero_init, adaln_modulation=t.adaln_modulation,
+        )
+        m = cfg.mgf
+        self.mgf = (
+            MGFHead(t.dim, m.image_size, m.patch_size, m.dim, m.n_layers, m.n_heads, m.mlp_ratio,
+                    m.mask_ratio, m.norm_pixel_loss)
+            if m.enabled else None
+        )
+        self.cla = CLAHead(cfg.cla.init_temperature) if cfg.cla.enabled else None
+        self.register_buffer("robot_obs_mean", torch.zeros(cfg.proprio_dim))
+        self.register_buffer("robot_obs_std", torch.ones(cfg.proprio_dim))
+
+    # ----- inputs -----------------------------------------------------------------------------
+
+    def _image(self, images: torch.Tensor, size: int, pad: int) -> torch.Tensor:
+        """uint8 (B, H, W, 3) -> normalised (B, 3, size, size), random-shifted in training only."""
+        x = preprocess_images(images.to(self.robot_obs_mean.device), size)
+        return random_shift(x, pad) if self.training else x
+
+    def _norm_robot_obs(self, robot_obs: torch.Tensor | None) -> torch.Tensor:
+        """Raw robot_obs (B, 15) -> normalised (B, 15) with the stored statistics."""
+        if robot_obs is None:
+            raise ValueError("use_proprio=True needs Observation.robot_obs")
+        r = robot_obs.to(self.robot_obs_mean.device, torch.float32)
+        return (r - self.robot_obs_mean) / self.robot_obs_std.clamp_min(1e-6)
+
+    def _obs_tokens(self, obs: Observation) -> torch.Tensor:
+        """Observation -> state tokens (B, N - 1, D): static, gripper (, proprio)."""
+        c = self.cfg
+        toks = [
+            self.static_encoder(self._image(obs.rgb_static, c.image_size_static, c.aug_shift_static)),
+            self.gripper_encoder(self._image(obs.rgb_gripper, c.image_size_gripper, c.aug_shift_gripper)),
+        ]
+        if self.proprio_encoder is not None:
+            toks.append(self.proprio_encoder(self._norm_robot_obs(obs.robot_obs)))
+        return torch.stack(toks, dim=1)
+
+    def _goal_image_token(self, images: torch.Tensor) -> torch.Tensor:
+        """Goal images uint8 (B, H, W, 3) -> goal tokens (B, 1, D)."""
+        x = self._image(images, self.cfg.image_size_static, self.cfg.aug_shift_static)
+        enc = self.goal_encoder if self.goal_encoder is not None else self.static_encoder
+        return self.transformer.embed_goal_image(enc(x))
+
+    def _goal_lang_token(self, texts: list[str]) -> torch.Tensor:
+        """B instructions -> goal tokens (B, 1, D)."""
+        return self.transformer.embed_goal_lang(self.text_encoder(texts).to(self.robot_obs_mean.device))
+
+    def _goal_token(self, goal: Goal) -> torch.Tensor:
+        """A Goal (language or image) -> goal tokens (B, 1, D)."""
+        if goal.lang is not None:
+            return self._goal_lang_token(goal.lang)
+        return self._goal_image_token(goal.rgb_static)
+
+    def _denoise(self, x: torch.Tensor, sigma: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """D(x; sigma) given the encoder output; x (B, T, A), sigma (B,), context (B, N, D)."""
+        return edm_denoise(
+            lambda x_in, c_noise: self.transformer.decode(x_in, c_noise, context),
+            x, sigma, self.cfg.diffusion.sigma_data,
+        )
+
+    # ----- training ---------------------------------------------------------------------------
+
+    def _encode_windows(
+        self, parts: list[TrainBatch], use_cla: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Encoder outputs for [vis (image goal), lang (language goal)] windows (n_all, N, D), and
+        for CLA the lang windows with their image goal (n_lang, N, D) or None.
+
+        fuse_batches: one ResNet pass and one encoder pass over all windows concatenated (exact:
+        GroupNorm and attention are per sample). Otherwise each part runs on its own and the CLA
+        pass re-encodes the observations, as the authors' training_step does.
+        """
+        vis, lang = parts[0], (parts[1] if len(parts) > 1 else None)
+        if not self.cfg.fuse_batches:
+            ctxs = [self.transformer.encode(self._goal_image_token(vis.goal_rgb_static), self._obs_tokens(vis.obs))]
+            ctx_cla = None
+            if lang is not None:
+                ctxs.append(self.transformer.encode(self._goal_lang_token(lang.lang), self._obs_tokens(lang.obs)))
+                if use_cla:
+                    ctx_cla = self.transformer.encode(
+                        self._goal_image_token(lang.goal_rgb_static), self._obs_tokens(lang.obs)
+                    )
+            return torch.cat(ctxs), ctx_cla
+        n_vis = vis.actions.shape[0]
+        obs_tok = self._obs_tokens(_cat_obs([p.obs for p in parts]))  # (n_all, N-1, D)
+        goal_imgs = [vis.goal_rgb_static] + ([lang.goal_rgb_static] if use_cla else [])
+        img_goal = self._goal_image_token(torch.cat(goal_imgs))
+        goals, enc_obs = [img_goal[:n_vis]], [obs_tok]
+        if lang is not None:
+            goals.append(self._goal_lang_token(lang.lang))
+        if use_cla:  # CLA's second encoder pass: lang windows with their image goal
+            goals.append(img_goal[n_vis:])
+            enc_obs.append(obs_tok[n_vis:])
+        ctx_all = self.transformer.encode(torch.cat(goals), torch.cat(enc_obs))
+        n_all = obs_tok.shape[0]
+        return ctx_all[:n_all], (ctx_all[n_all:] if use_cla else None)
+
+    def compute_loss(self, batch: PlayBatch) -> tuple[torch.Tensor, dict[str, float]]:
+        """Paper Eq. (L_MDT) = L_SM + alpha L_MGF + beta L_CLA, averaged over the batches present.
+
+        As in the authors' training_step: per batch (vis: image goals, lang: language goals)
+        L_SM + alpha L_MGF, CLA added for lang only, the sum divided by the number of batches.
+        With fuse_batches all parts share one ResNet pass and one transformer-encoder pass.
+        """
+        c = self.cfg
+        parts: list[TrainBatch] = [batch.vis] + ([batch.lang] if batch.lang is not None else [])
+        if batch.lang is not None and batch.lang.lang is None:
+            raise ValueError("PlayBatch.lang needs TrainBatch.lang instructions")
+        sizes = [p.actions.shape[0] for p in parts]
+        n_vis, n_all = sizes[0], sum(sizes)
+        use_cla = self.cla is not None and batch.lang is not None
+        device = self.robot_obs_mean.device
+
+        ctx, ctx_cla = self._encode_windows(parts, use_cla)  # (n_all, N, D), (n_lang, N, D) | None
+
+        d = c.diffusion
+        actions = torch.cat([p.actions for p in parts]).to(device, torch.float32)
+        sigma = sample_log_logistic(
+            # loc = ln(sigma_data) (authors' loglogistic density)
+            n_all, math.log(d.sigma_data), d.density_scale, d.sigma_min, d.sigma_max,
+            device=device,
+        )
+        sm = edm_loss(
+            lambda x_in, c_noise: self.transformer.decode(x_in, c_noise, ctx),
+            actions, sigma, torch.randn_like(actions), d.sigma_data, reduction="none",
+        )
+        sm_parts = [s.mean() for s in sm.split(sizes)]
+        total = torch.stack(sm_parts).sum()
+        logs: dict[str, float] = {"loss_sm": float(torch.stack(sm_parts).mean().detach())}
+
+        if self.mgf is not None:
+            future = preprocess_images(
+                torch.cat([p.future_rgb_static for p in parts]).to(device), c.mgf.image_size
+            )
+            mgf, _ = self.mgf(ctx, future, reduction="none")
+            mgf_parts = torch.stack([s.mean() for s in mgf.split(sizes)])
+            total = total + c.mgf.weight * mgf_parts.sum()
+            logs["loss_mgf"] = float(mgf_parts.mean().detach())
+        if use_cla:
+            k = c.cla.token_index
+            cla = self.cla(ctx_cla[:, k], ctx[n_vis:, k])
+            total = total + c.cla.weight * cla
+            logs["loss_cla"] = float(cla.detach())
+        total = total / len(parts)
+        logs["loss"] = float(total.detach())
+        return total, logs
+
+    # ----- inference --------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def predict_actions(
+        self, obs: Observation, goal: Goal, noise: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """DDIM action chunks (B, T, A) in [-1, 1]; `noise` (B, T, A) ~ N(0, I) fixes the start.
+
+        The encoder sees neither sigma nor actions, so it runs once per chunk and the 10 DDIM
+        steps run the decoder only; cache_encoder=False re-runs it every step (authors' code).
+        """
+        c, d = self.cfg, self.cfg.diffusion
+        device = self.robot_obs_mean.device
+        obs_tok = self._obs_tokens(obs)
+        goal_tok = self._goal_token(goal)
+        b = obs_tok.shape[0]
+        if noise is None:
+            noise = torch.randn(b, c.action_chunk, c.action_dim, device=device)
+        x = noise.to(device, torch.float32) * d.sigma_max
+        sigmas = exponential_sigmas(d.sampling_steps, d.sampling_sigma_min, d.sigma_max, device=device)
+        if c.cache_encoder:
+            context = self.transformer.encode(goal_tok, obs_tok)
+
+            def denoiser(x_t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+                return self._denoise(x_t, s, context)
+        else:
+
+            def denoiser(x_t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+                return self._denoise(x_t, s, self.transformer.encode(goal_tok, obs_tok))
+
+        return sample_ddim(denoiser, x, sigmas).clamp(-1.0, 1.0)
+
+    def reset(self) -> None:
+        """No per-episode state: instruction embeddings are deterministic and stay cached."""
+
+    def set_normalization(self, stats: dict) -> None:
+        """Store robot_obs mean/std as buffers; stats = {"robot_obs": {"mean": [...], "std": [...]}}."""
+        ro = stats.get("robot_obs")
+        if ro is None:
+            return
+        mean = torch.as_tensor(ro["mean"], dtype=torch.float32).flatten()
+        std = torch.as_tensor(ro["std"], dtype=torch.float32).flatten()
+        if mean.numel() != self.cfg.proprio_dim or std.numel() != self.cfg.proprio_dim:
+            raise ValueError(
+                f"robot_obs stats have {mean.numel()}/{std.numel()} entries, proprio_dim={self.cfg.proprio_dim}"
+            )
+        self.robot_obs_mean.copy_(mean)
+        self.robot_obs_std.copy_(std)
+
+
+__all__ = ["MDTPolicy"]

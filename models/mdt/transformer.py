@@ -1,0 +1,226 @@
+"""MDT score network: a goal/state transformer encoder and an adaLN action-denoising decoder.
+
+Shapes: B batch, N encoder tokens ([goal, static, gripper (, proprio)]), T action tokens,
+D model width, A action dim.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def sinusoidal_embedding(x: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """Sinusoidal features of scalars x (B,) -> (B, dim) (the noise embedding's first stage)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=x.device, dtype=torch.float32) / half)
+    args = x.float()[:, None] * freqs[None]
+    emb = torch.cat([torch.sin(args), torch.cos(args)], dim=-1)
+    return F.pad(emb, (0, dim % 2))
+
+
+class Attention(nn.Module):
+    """Multi-head (self or cross) attention over F.scaled_dot_product_attention."""
+
+    def __init__(
+        self, dim: int, n_heads: int, attn_dropout: float = 0.0, resid_dropout: float = 0.0,
+        causal: bool = False, cross: bool = False,
+    ) -> None:
+        super().__init__()
+        self.n_heads = n_heads
+        self.causal = causal
+        self.cross = cross
+        self.attn_dropout = attn_dropout
+        if cross:
+            self.q = nn.Linear(dim, dim)
+            self.kv = nn.Linear(dim, 2 * dim)
+        else:
+            self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim, bias=False)  # authors: qkv with bias, output without
+        self.drop = nn.Dropout(resid_dropout)
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, L, D) -> (B, H, L, D / H)."""
+        b, n, d = x.shape
+        return x.view(b, n, self.n_heads, d // self.n_heads).transpose(1, 2)
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, L, D), context (B, S, D) for cross-attention -> (B, L, D)."""
+        if self.cross:
+            q = self.q(x)
+            k, v = self.kv(context).chunk(2, dim=-1)
+        else:
+            q, k, v = self.qkv(x).chunk(3, dim=-1)
+        # is_causal with L != S is SDPA's top-left-aligned mask: the authors' cross-attn quirk
+        y = F.scaled_dot_product_attention(
+            self._heads(q), self._heads(k), self._heads(v),
+            dropout_p=self.attn_dropout if self.training else 0.0, is_causal=self.causal,
+        )
+        y = y.transpose(1, 2).reshape(x.shape)
+        return self.drop(self.proj(y))
+
+
+class MLP(nn.Module):
+    """Linear -> GELU -> Linear -> Dropout (no bias, as the authors' blocks)."""
+
+    def __init__(self, dim: int, ratio: int = 4, dropout: float = 0.0, bias: bool = False) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, ratio * dim, bias=bias)
+        self.fc2 = nn.Linear(ratio * dim, dim, bias=bias)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, L, D) -> (B, L, D)."""
+        return self.drop(self.fc2(F.gelu(self.fc1(x))))
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block: x + attn(LN x); x + mlp(LN x)."""
+
+    def __init__(
+        self, dim: int, n_heads: int, mlp_ratio: int = 4, attn_dropout: float = 0.0,
+        resid_dropout: float = 0.0, mlp_dropout: float = 0.0, causal: bool = False, mlp_bias: bool = False,
+    ) -> None:
+        super().__init__()
+        self.ln1 = nn.LayerNorm(dim)
+        self.attn = Attention(dim, n_heads, attn_dropout, resid_dropout, causal=causal)
+        self.ln2 = nn.LayerNorm(dim)
+        self.mlp = MLP(dim, mlp_ratio, mlp_dropout, bias=mlp_bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, L, D) -> (B, L, D)."""
+        x = x + self.attn(self.ln1(x))
+        return x + self.mlp(self.ln2(x))
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor, form: str) -> torch.Tensor:
+    """adaLN modulation of x (B, L, D) by shift, scale (B, 1, D): DiT or the authors' form."""
+    if form == "dit":
+        return x * (1 + scale) + shift  # DiT (paper cites Peebles & Xie): identity at scale 0
+    return shift + x * scale  # authors' code (digest 1.8.5)
+
+
+class DecoderBlock(nn.Module):
+    """Causal self-attention (adaLN) -> cross-attention to the encoder -> MLP (adaLN)."""
+
+    def __init__(
+        self, dim: int, n_heads: int, mlp_ratio: int = 4, attn_dropout: float = 0.0,
+        resid_dropout: float = 0.0, mlp_dropout: float = 0.0, causal_cross_attention: bool = False,
+        modulation: str = "dit",
+    ) -> None:
+        super().__init__()
+        self.modulation = modulation
+        self.ln1 = nn.LayerNorm(dim)
+        self.self_attn = Attention(dim, n_heads, attn_dropout, resid_dropout, causal=True)
+        self.ln2 = nn.LayerNorm(dim)
+        self.cross_attn = Attention(
+            dim, n_heads, attn_dropout, resid_dropout, causal=causal_cross_attention, cross=True
+        )
+        self.ln3 = nn.LayerNorm(dim)
+        self.mlp = MLP(dim, mlp_ratio, mlp_dropout)
+        self.adaln = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))  # paper: AdaLN on sigma
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """x (B, T, D), context (B, N, D), cond (B, D) noise embedding -> (B, T, D)."""
+        sh1, sc1, g1, sh2, sc2, g2 = self.adaln(cond)[:, None].chunk(6, dim=-1)
+        x = x + g1 * self.self_attn(modulate(self.ln1(x), sh1, sc1, self.modulation))
+        x = x + self.cross_attn(self.ln2(x), context)
+        return x + g2 * self.mlp(modulate(self.ln3(x), sh2, sc2, self.modulation))
+
+
+class MDTTransformer(nn.Module):
+    """Encoder over [goal, state tokens]; decoder denoising T action tokens conditioned on it."""
+
+    def __init__(
+        self,
+        action_dim: int = 7,
+        action_chunk: int = 10,
+        n_obs_tokens: int = 2,
+        goal_dim: int = 512,
+        lang_dim: int = 512,
+        dim: int = 512,
+        n_heads: int = 8,
+        n_enc_layers: int = 4,
+        n_dec_layers: int = 6,
+        mlp_ratio: int = 4,
+        attn_dropout: float = 0.3,
+        resid_dropout: float = 0.1,
+        mlp_dropout: float = 0.05,
+        embed_dropout: float = 0.0,
+        causal_cross_attention: bool = False,
+        action_pos_emb: bool = True,
+        adaln_zero_init: bool = True,
+        adaln_modulation: str = "dit",
+    ) -> None:
+        super().__init__()
+        self.dim = dim
+        # goal token MLPs (authors: 512 -> 2D -> D with GELU), one per goal modality
+        self.goal_img_mlp = nn.Sequential(nn.Linear(goal_dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+        self.goal_lang_mlp = nn.Sequential(nn.Linear(lang_dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+        self.enc_pos = nn.Parameter(torch.zeros(1, 1 + n_obs_tokens, dim))
+        self.enc_drop = nn.Dropout(embed_dropout)
+        self.encoder = nn.ModuleList(
+            Block(dim, n_heads, mlp_ratio, attn_dropout, resid_dropout, mlp_dropout)
+            for _ in range(n_enc_layers)
+        )
+        self.enc_ln = nn.LayerNorm(dim)
+        # noise embedding: sinusoidal(c_noise) -> Linear -> Mish -> Linear (authors)
+        self.sigma_mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.Mish(), nn.Linear(2 * dim, dim))
+        self.action_in = nn.Linear(action_dim, dim)
+        self.action_pos = nn.Parameter(torch.zeros(1, action_chunk, dim)) if action_pos_emb else None
+        self.dec_drop = nn.Dropout(embed_dropout)
+        self.decoder = nn.ModuleList(
+            DecoderBlock(dim, n_heads, mlp_ratio, attn_dropout, resid_dropout, mlp_dropout,
+                         causal_cross_attention, adaln_modulation)
+            for _ in range(n_dec_layers)
+        )
+        self.dec_ln = nn.LayerNorm(dim)
+        self.action_out = nn.Linear(dim, action_dim)
+        self._init(adaln_zero_init)
+
+    def _init(self, adaln_zero_init: bool) -> None:
+        """N(0, 0.02) Linear weights, zero biases (authors); optionally DiT adaLN-Zero."""
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.normal_(m.weight, std=0.02)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+        nn.init.normal_(self.enc_pos, std=0.02)
+        if self.action_pos is not None:
+            nn.init.normal_(self.action_pos, std=0.02)
+        if adaln_zero_init:
+            for blk in self.decoder:
+                nn.init.zeros_(blk.adaln[-1].weight)
+                nn.init.zeros_(blk.adaln[-1].bias)
+
+    def embed_goal_image(self, goal_vec: torch.Tensor) -> torch.Tensor:
+        """Goal-image vector (B, goal_dim) -> goal token (B, 1, D)."""
+        return self.goal_img_mlp(goal_vec)[:, None]
+
+    def embed_goal_lang(self, lang_vec: torch.Tensor) -> torch.Tensor:
+        """Language embedding (B, lang_dim) -> goal token (B, 1, D)."""
+        return self.goal_lang_mlp(lang_vec)[:, None]
+
+    def encode(self, goal_token: torch.Tensor, obs_tokens: torch.Tensor) -> torch.Tensor:
+        """goal (B, 1, D) + state tokens (B, N-1, D) -> latent goal-conditioned state (B, N, D)."""
+        x = self.enc_drop(torch.cat([goal_token, obs_tokens], dim=1) + self.enc_pos)
+        for blk in self.encoder:
+            x = blk(x)
+        return self.enc_ln(x)
+
+    def decode(self, x_in: torch.Tensor, c_noise: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """F(c_in x, c_noise): scaled noisy actions (B, T, A), c_noise (B,), context (B, N, D) -> (B, T, A)."""
+        cond = self.sigma_mlp(sinusoidal_embedding(c_noise, self.dim))
+        h = self.action_in(x_in)
+        if self.action_pos is not None:
+            h = h + self.action_pos[:, : h.shape[1]]
+        h = self.dec_drop(h)
+        for blk in self.decoder:
+            h = blk(h, context, cond)
+        return self.action_out(self.dec_ln(h))
+
+
+__all__ = ["sinusoidal_embedding", "Attention", "MLP", "Block", "modulate", "DecoderBlock", "MDTTransformer"]

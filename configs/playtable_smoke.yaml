@@ -14,8 +14,10 @@ data:
     frames_train: 6000
     parts: 2
     lang_fraction: 0.01   # CALVIN's label density: about 1 labelled window per 100 frames
+    home_prob: 0.5        # half the tasks start near the reset pose, where eval chains start
+    action_noise: 0.3     # DART: noisy execution, clean labels, so the policy learns recovery
 train:
-  max_steps: 1200
+  max_steps: 800
   batch_vis: 32
   batch_lang: 32
   lr: 3.0e-4              # paper 1e-4 at batch 512; a tiny model on tiny batches can go higher

@@ -35,7 +35,8 @@ def _collect_split(split_dir: Path, cfg: ExperimentConfig, n_frames: int, seed: 
     coll = cfg.data.collect
     n_parts = max(1, coll.parts)
     stride = part_stride(n_frames, n_parts)  # part i writes frame ids [i * stride, ...)
-    args = [(split_dir, cfg.env, seed * 1000 + i, min(stride, n_frames - i * stride), i * stride)
+    args = [(split_dir, cfg.env, seed * 1000 + i, min(stride, n_frames - i * stride), i * stride,
+             coll.tasks_per_episode, coll.home_prob, coll.action_noise)
             for i in range(n_parts) if n_frames - i * stride > 0]
     t0 = time.time()
     if parallel and len(args) > 1:

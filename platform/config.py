@@ -36,6 +36,9 @@ class CollectConfig:
     frames_val: int = 0  # frames in `validation/` (0: none)
     parts: int = 2  # collection parts, run in parallel as Ray tasks
     lang_fraction: float = 0.01  # labelled windows per frame; CALVIN has about 1 %
+    tasks_per_episode: int = 8  # tasks chained into one unsegmented episode
+    home_prob: float = 0.0  # chance of returning near the reset pose between tasks
+    action_noise: float = 0.0  # DART-style noise on executed expert actions (labels stay clean)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -47,6 +50,12 @@ class CollectConfig:
             raise ValueError(f"parts must be >= 1, got {self.parts}")
         if not 0.0 <= self.lang_fraction <= 1.0:
             raise ValueError(f"lang_fraction must be in [0, 1], got {self.lang_fraction}")
+        if self.tasks_per_episode < 1:
+            raise ValueError(f"tasks_per_episode must be >= 1, got {self.tasks_per_episode}")
+        if not 0.0 <= self.home_prob <= 1.0:
+            raise ValueError(f"home_prob must be in [0, 1], got {self.home_prob}")
+        if not 0.0 <= self.action_noise <= 1.0:
+            raise ValueError(f"action_noise must be in [0, 1], got {self.action_noise}")
 
 
 @dataclass

@@ -506,9 +506,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="override the base config for every trial")
     parser.add_argument("--dry-run", action="store_true", help="print the trials and exit")
     parser.add_argument("--out", help="sweep directory (default runs/sweeps/<name>)")
+    parser.add_argument("--cpu-per-trial", type=float, help="CPUs each trial reserves (default: the file's)")
     args = parser.parse_args(argv)
     try:
         spec = load_sweep(args.sweep)
+        if args.cpu_per_trial:
+            spec = dataclasses.replace(spec, cpu_per_trial=args.cpu_per_trial)
         base_path = args.base or spec.base
         base_layers = [(str(base_path), read_yaml(resolve_path(base_path)))]
         base_layers += override_layers(args.overrides)

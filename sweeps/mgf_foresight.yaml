@@ -3,6 +3,7 @@ name: mgf_foresight
 description: MGF foresight distance ablation (paper Tab. prediction horizon)
 base: configs/playtable_smoke.yaml
 metric: {name: eval/avg_len, mode: max}
+cpu_per_trial: 2   # smoke trials use both cores of a laptop; --cpu-per-trial changes it
 search: {algorithm: grid, seeds: [0]}
 params:
   model.mgf.foresight: {grid: [1, 3, 9]}

@@ -46,9 +46,26 @@ def _hold_action(rng: np.random.Generator, gripper: float) -> np.ndarray:
     return np.clip(a, -1, 1)
 
 
+def _home_action(robot_obs: np.ndarray, home: np.ndarray, cfg: PlayTableConfig, gripper: float) -> np.ndarray:
+    """One P-controller step back toward the home (reset) TCP pose."""
+    a = np.zeros(7)
+    a[:3] = (home[:3] - robot_obs[:3]) / cfg.max_rel_pos * 0.5
+    a[3:6] = (np.angle(np.exp(1j * (home[3:6] - robot_obs[3:6])))) / cfg.max_rel_orn * 0.5
+    a[6] = gripper
+    return np.clip(a, -1, 1)
+
+
 def collect_part(split_dir: Path, cfg: PlayTableConfig, seed: int, n_frames: int, start_frame_id: int,
-                 tasks_per_episode: int = 8) -> PartResult:
-    """Write exactly n_frames frames with ids start_frame_id.. into split_dir; return a PartResult."""
+                 tasks_per_episode: int = 8, home_prob: float = 0.0, action_noise: float = 0.0) -> PartResult:
+    """Write exactly n_frames frames with ids start_frame_id.. into split_dir; return a PartResult.
+
+    `home_prob`: chance that the robot returns near its reset pose between tasks, so that
+    play data also shows tasks started from there (where every evaluation chain starts).
+    `action_noise`: std of Gaussian noise added to the executed expert actions while the
+    clean expert action is recorded as `rel_actions` (DART, Laskey et al. 2017): the data then
+    shows how the expert corrects small deviations. With noise > 0 replaying `rel_actions`
+    no longer reproduces the recorded trajectory exactly.
+    """
     t0 = time.time()
     env = PlayTableEnv(cfg)
     expert = ScriptedExpert(env)
@@ -64,9 +81,15 @@ def collect_part(split_dir: Path, cfg: PlayTableConfig, seed: int, n_frames: int
             done_tasks: list[tuple[int, int, str]] = []
             last_cat = None
 
-            def do_step(a: np.ndarray) -> dict:
+            home = obs["robot_obs"][:6].copy()
+
+            def do_step(a: np.ndarray, noisy: bool = False) -> dict:
                 nonlocal obs
-                new_obs, info = env.step(a)
+                executed = a
+                if noisy and action_noise > 0:
+                    executed = a.copy()
+                    executed[:6] = np.clip(a[:6] + rng.normal(0.0, action_noise, 6), -1, 1)
+                new_obs, info = env.step(executed)
                 # CALVIN: actions[t] is the TCP pose of frame t+1 plus the gripper action
                 absolute = np.concatenate([new_obs["robot_obs"][:6], a[6:7]])
                 writer.add_frame({"rgb_static": obs["rgb_static"], "rgb_gripper": obs["rgb_gripper"],
@@ -83,6 +106,11 @@ def collect_part(split_dir: Path, cfg: PlayTableConfig, seed: int, n_frames: int
                     if writer.next_id >= end_id:
                         break
                     do_step(_hold_action(rng, grip))
+                if done_tasks and rng.random() < home_prob:
+                    for _ in range(60):
+                        if writer.next_id >= end_id or np.abs(obs["robot_obs"][:3] - home[:3]).max() < 0.02:
+                            break
+                        do_step(_home_action(obs["robot_obs"], home, cfg, grip), noisy=True)
                 if writer.next_id >= end_id:
                     break
                 sym = T.symbolic_from_scene_obs(obs["scene_obs"])
@@ -95,7 +123,7 @@ def collect_part(split_dir: Path, cfg: PlayTableConfig, seed: int, n_frames: int
                 res.n_attempted += 1
                 completed = None
                 while not expert.done and writer.next_id < end_id:
-                    info = do_step(expert.act())
+                    info = do_step(expert.act(), noisy=True)
                     if completed is None and T.TASK_SPECS[task].check(start_info, info):
                         completed = writer.next_id  # first frame whose state shows success
                 if completed is not None:
@@ -155,7 +183,7 @@ def part_stride(n_frames: int, n_parts: int) -> int:
 
 def collect_split(split_dir: Path, cfg: PlayTableConfig, n_frames: int, seed: int, n_parts: int = 1,
                   lang_fraction: float = 0.01, embed_text: Callable[[list[str]], np.ndarray] | None = None,
-                  tasks_per_episode: int = 8) -> dict:
+                  tasks_per_episode: int = 8, home_prob: float = 0.0, action_noise: float = 0.0) -> dict:
     """Collect n_frames in n_parts sequential parts (contiguous ids from 0) and finalize the split."""
     if n_frames < 1 or n_parts < 1:
         raise ValueError(f"n_frames and n_parts must be >= 1, got {n_frames}, {n_parts}")
@@ -166,5 +194,6 @@ def collect_split(split_dir: Path, cfg: PlayTableConfig, n_frames: int, seed: in
         n = min(stride, n_frames - start)
         if n <= 0:
             break
-        parts.append(collect_part(Path(split_dir), cfg, seed * 1_000_003 + i, n, start, tasks_per_episode))
+        parts.append(collect_part(Path(split_dir), cfg, seed * 1_000_003 + i, n, start, tasks_per_episode,
+                                  home_prob, action_noise))
     return finalize_split(Path(split_dir), parts, lang_fraction, seed, embed_text)

@@ -42,9 +42,10 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
 
 def node_info() -> dict:
     """Where this code runs: host, OS, Python and whether `platform` is the project's package."""
-    import platform as plat
     import socket
     import sys
+
+    import platform as plat
 
     return {
         "host": socket.gethostname(),

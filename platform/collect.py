@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from platform.config import ConfigError, ExperimentConfig, finalize, load_config, to_dict
+from platform.config import ExperimentConfig, cli_config, to_dict
 
 DONE = "COLLECTED.json"
 
@@ -91,11 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--serial", action="store_true", help="no Ray: parts one after another")
     args = parser.parse_args(argv)
-    try:
-        cfg = finalize(load_config(args.config, args.overrides))
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    cfg = cli_config(args.config, args.overrides)
     print(ensure_dataset(cfg, parallel=not args.serial))
     return 0
 

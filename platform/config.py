@@ -278,7 +278,7 @@ def _rebuild(cls, kwargs: dict, prefix: str, origins: dict[str, str]) -> Any:
         if isinstance(err, ConfigError):
             raise
         culprit = _culprit(str(err), kwargs, prefix, origins)
-        raise ConfigError(f"{origins.get(culprit, 'defaults')}: invalid value for '{culprit}': {err}")
+        raise ConfigError(f"{origins.get(culprit, 'defaults')}: invalid value for '{culprit}': {err}") from err
 
 
 def _culprit(message: str, kwargs: dict, prefix: str, origins: dict[str, str]) -> str:
@@ -376,6 +376,17 @@ def load_config(path: str | Path | None, overrides: list[str] | None = None) -> 
     if path is not None:
         layers.append((str(path), read_yaml(path)))
     return build_config(layers + override_layers(overrides or []))
+
+
+def cli_config(path: str | Path | None, overrides: list[str]) -> ExperimentConfig:
+    """Load and finalize a config for a CLI; on a config problem print it and exit with 2."""
+    import sys
+
+    try:
+        return finalize(load_config(path, overrides))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def override_layers(items: list[str]) -> list[tuple[str, dict]]:

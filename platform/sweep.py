@@ -26,17 +26,16 @@ from pathlib import Path
 from typing import Any
 
 from platform.config import (
-    PROJECT_ROOT,
     ConfigError,
     ExperimentConfig,
-    nest,
-    suggest,
     build_config,
     dump_yaml,
     finalize,
+    nest,
     override_layers,
     read_yaml,
     resolve_path,
+    suggest,
 )
 
 DISTRIBUTIONS = ("grid", "choice", "uniform", "loguniform", "int")
@@ -376,22 +375,26 @@ def _tune_callback(tracker, parent_id: str, sweep_dir: Path, base_layers: list, 
     return TrialTracker()
 
 
+def _domain(kind: str, v: list):
+    """A Tune search domain for one sweep param (non-grid searches)."""
+    from ray import tune
+
+    if kind in ("choice", "grid"):
+        return tune.choice(v)
+    if kind == "uniform":
+        return tune.uniform(v[0], v[1])
+    if kind == "loguniform":
+        return tune.loguniform(v[0], v[1])
+    return tune.randint(int(v[0]), int(v[1]) + 1)  # int: inclusive bounds
+
+
 def _param_space(spec: SweepSpec):
     from ray import tune
 
     if spec.search.algorithm == "grid":
         params = {k: tune.grid_search(d["grid"]) for k, d in spec.params.items()}
         return {"params": params, "seed": tune.grid_search(list(spec.search.seeds))}
-    space = {}
-    for key, dist in spec.params.items():
-        kind, v = next(iter(dist.items()))
-        space[key] = {
-            "choice": lambda: tune.choice(v),
-            "grid": lambda: tune.choice(v),
-            "uniform": lambda: tune.uniform(v[0], v[1]),
-            "loguniform": lambda: tune.loguniform(v[0], v[1]),
-            "int": lambda: tune.randint(int(v[0]), int(v[1]) + 1),
-        }[kind]()
+    space = {key: _domain(*next(iter(dist.items()))) for key, dist in spec.params.items()}
     return {"params": space}
 
 

@@ -14,14 +14,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from platform.config import (
-    ConfigError,
-    ExperimentConfig,
-    dump_yaml,
-    finalize,
-    load_config,
-    resolve_path,
-)
+from platform.config import ExperimentConfig, cli_config, dump_yaml, resolve_path
 
 MetricsFn = Callable[[dict[str, float], int], None]
 
@@ -184,11 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--run-dir", default=None, help="default: runs/<name>/seed<k>")
     parser.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
     args = parser.parse_args(argv)
-    try:
-        cfg = finalize(load_config(args.config, args.overrides))
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    cfg = cli_config(args.config, args.overrides)
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
 
     from platform.tracking import log_run_record, tracker_for

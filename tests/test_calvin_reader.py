@@ -6,6 +6,10 @@ import json
 import pickle
 import shutil
 from pathlib import Path
+
+import numpy as np
+import pytest
+
 from platform.data import cache as cache_mod
 from platform.data import keys as K
 from platform.data.batching import PlayBatchSampler
@@ -17,10 +21,6 @@ from platform.data.goal_sampling import (
     sample_goal_offsets,
     truncated_geometric_mean,
 )
-
-import numpy as np
-import pytest
-
 from tests.fixtures.calvin_official import decode_frame_id, write_official_calvin_split
 
 T, V = 10, 3

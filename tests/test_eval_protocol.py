@@ -43,7 +43,7 @@ def test_chains_are_deterministic_feasible_and_never_repeat_a_category():
     assert a != generate_chains(30, 5, seed=4)
     for chain in a:
         state = dict(chain.initial_state)
-        for prev, task in zip((None,) + chain.tasks, chain.tasks):
+        for prev, task in zip((None,) + chain.tasks, chain.tasks, strict=False):
             assert T.is_applicable(task, state)
             assert prev is None or T.TASK_SPECS[prev].category != T.TASK_SPECS[task].category
             state = T.apply_task(task, state)

@@ -6,7 +6,6 @@ import subprocess
 import sys
 
 import platform
-
 from platform.config import PROJECT_ROOT
 
 

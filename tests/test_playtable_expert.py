@@ -80,7 +80,7 @@ def test_collector_writes_a_tiny_split_in_calvin_layout(tmp_path):
     assert n >= 1 and res["n_annotations"] == n and len(ann["language"]["task"]) == n
     assert ann["language"]["emb"].shape == (n, 1, 384) and ann["info"]["episodes"] == []
     oracle = T.TaskOracle()
-    for (s, e), task in zip(ann["info"]["indx"], ann["language"]["task"]):
+    for (s, e), task in zip(ann["info"]["indx"], ann["language"]["task"], strict=True):
         assert e - s + 1 <= 64
         assert any(a <= s and e <= b for a, b in segs), (s, e)
         so_s = np.load(split / f"episode_{s:07d}.npz")["scene_obs"]

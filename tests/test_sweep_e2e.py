@@ -8,7 +8,8 @@ import pytest
 import yaml
 
 from platform.config import PROJECT_ROOT
-from platform.sweep import load_sweep, main as sweep_main
+from platform.sweep import load_sweep
+from platform.sweep import main as sweep_main
 
 pytestmark = pytest.mark.slow
 

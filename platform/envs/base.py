@@ -27,5 +27,5 @@ class EnvAdapter(ABC):
     def get_info(self) -> dict:
         """Everything a task oracle needs to judge success between two moments."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - optional hook, a no-op by default
         """Release simulator resources."""

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -19,6 +19,7 @@ from platform.envs.playtable.expert import ScriptedExpert
 from platform.envs.playtable.language import TRAIN_INSTRUCTIONS
 
 WINDOW_MAX = 64  # CALVIN's annotation window length (lang_ann.yaml: min = max = 64)
+PROGRESS_EVERY = 1000  # frames between progress lines of a part
 WINDOW_TAIL = (1, 5)  # frames a window extends past the first frame showing success
 
 
@@ -96,7 +97,10 @@ def collect_part(split_dir: Path, cfg: PlayTableConfig, seed: int, n_frames: int
                                   "robot_obs": obs["robot_obs"], "scene_obs": obs["scene_obs"],
                                   "actions": absolute, "rel_actions": a})
                 obs = new_obs
-                scene_hist.append(obs["scene_obs"])
+                if (writer.next_id - start_frame_id) % PROGRESS_EVERY == 0:
+                    print(f"[collect] part at frame id {start_frame_id}: {writer.next_id - start_frame_id}"
+                          f"/{n_frames} frames ({time.time() - t0:.0f}s)", flush=True)
+                scene_hist.append(obs["scene_obs"])  # noqa: B023 - rebound per episode with do_step
                 return info
 
             for _ in range(tasks_per_episode):

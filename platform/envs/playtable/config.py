@@ -75,7 +75,7 @@ class PlayTableConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "PlayTableConfig":
+    def from_dict(cls, d: dict[str, Any]) -> PlayTableConfig:
         """Build from a dict, rejecting unknown keys."""
         known = {f.name for f in fields(cls)}
         bad = set(d) - known

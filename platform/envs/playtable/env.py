@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -98,7 +97,7 @@ class PlayTableEnv(EnvAdapter):
             ll.append(info[8])
             ul.append(info[9])
         self._ll, self._ul = ll, ul
-        self._jr = [u - l for l, u in zip(ll, ul)]
+        self._jr = [hi - lo for lo, hi in zip(ll, ul, strict=True)]
         self._rest = list(NEUTRAL_JOINTS) + [0.04, 0.04]
         self._static_view = p.computeViewMatrix([1.55, -1.75, 1.75], [-0.12, -0.05, 0.42], [0, 0, 1],
                                                 physicsClientId=c)
@@ -271,7 +270,7 @@ class PlayTableEnv(EnvAdapter):
         c = self.cid
         ro = np.asarray(robot_obs, dtype=np.float64)
         q = ro[7:14]
-        for j, v in zip(ARM_JOINTS, q):
+        for j, v in zip(ARM_JOINTS, q, strict=False):
             p.resetJointState(self.robot, j, float(v), 0.0, physicsClientId=c)
         self.gripper_action = 1.0 if ro[14] > 0 else -1.0
         w = float(np.clip(ro[6] / 2, 0.0, 0.04))
@@ -311,7 +310,7 @@ class PlayTableEnv(EnvAdapter):
 
     def _apply_arm(self, q: np.ndarray) -> None:
         """Position-control the arm toward joint targets q."""
-        for j, v in zip(ARM_JOINTS, q):
+        for j, v in zip(ARM_JOINTS, q, strict=False):
             p.setJointMotorControl2(self.robot, j, p.POSITION_CONTROL, targetPosition=float(v), force=ARM_FORCE,
                                     maxVelocity=ARM_MAX_VEL, physicsClientId=self.cid)
 

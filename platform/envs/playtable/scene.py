@@ -101,7 +101,7 @@ def _inertial(mass: float, i: float = 1e-3) -> str:
 
 def _sub(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, ...]:
     """Elementwise a - b."""
-    return tuple(x - y for x, y in zip(a, b))
+    return tuple(x - y for x, y in zip(a, b, strict=True))
 
 
 WOOD = (0.72, 0.55, 0.38, 1.0)

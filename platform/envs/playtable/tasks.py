@@ -9,8 +9,8 @@ velocities, contact lists) without touching the oracle.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -116,7 +116,7 @@ def apply_task(task: str, sym: Symbolic) -> Symbolic:
 def all_initial_states() -> list[Symbolic]:
     """Every combination of the articulated symbolic values (16 states)."""
     keys = list(SYMBOLIC_DOMAINS)
-    return [dict(zip(keys, vals)) for vals in itertools.product(*SYMBOLIC_DOMAINS.values())]
+    return [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*SYMBOLIC_DOMAINS.values())]
 
 
 def random_symbolic_state(rng: np.random.Generator) -> Symbolic:

@@ -30,6 +30,8 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
 
     if ray.is_initialized():
         return
+    # Keep every trial's progress line instead of "[repeated 3x across cluster]".
+    os.environ.setdefault("RAY_DEDUP_LOGS", "0")
     address = address or os.environ.get("RAY_ADDRESS")
     kwargs: dict = {"runtime_env": runtime_env(address), "include_dashboard": False,
                     "log_to_driver": True, "configure_logging": False}

@@ -215,6 +215,9 @@ def run_trial(config: dict, ctx: dict) -> None:
     finals = []
     for seed in seeds:
         cfg = trial_config(ctx["base_layers"], params, seed, ctx["source"])
+        if cfg.train.num_threads == 0:  # use the CPUs this trial reserved, at least one thread
+            threads = max(1, int(ctx["cpu_per_trial"]))
+            cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_threads=threads))
         run_dir = Path(ctx["sweep_dir"]) / "trials" / trial_key(params, seed)
         done_file = run_dir / "result.json"
         if done_file.is_file():
@@ -423,7 +426,7 @@ def run_sweep(spec: SweepSpec, base_layers: list, source: str, sweep_dir: Path, 
         init_ray()
         ensure_dataset(base_cfg)
         ctx = {"base_layers": base_layers, "source": source, "sweep_dir": str(sweep_dir),
-               "seeds": list(spec.search.seeds)}
+               "seeds": list(spec.search.seeds), "cpu_per_trial": spec.cpu_per_trial}
         cpus = ray.cluster_resources().get("CPU", 1)
         max_conc = spec.search.max_concurrent or max(1, int(cpus // spec.cpu_per_trial))
         search_alg, num_samples = None, 1
@@ -500,6 +503,12 @@ def run_sweep(spec: SweepSpec, base_layers: list, source: str, sweep_dir: Path, 
     return {"rows": rows, "table": table, "text": text, "parent_run_id": parent_id}
 
 
+def default_sweep_dir(spec: SweepSpec, base_cfg: ExperimentConfig) -> Path:
+    """`runs/sweeps/<sweep>/<base name>_<hash>`: trials of another base config never mix in."""
+    digest = hashlib.sha1(dump_yaml(base_cfg).encode()).hexdigest()[:8]
+    return resolve_path(base_cfg.output_dir) / "sweeps" / spec.name / f"{base_cfg.name}_{digest}"
+
+
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point."""
     parser = argparse.ArgumentParser(prog="python -m platform.sweep", description=__doc__)
@@ -509,12 +518,19 @@ def main(argv: list[str] | None = None) -> int:
                         help="override the base config for every trial")
     parser.add_argument("--dry-run", action="store_true", help="print the trials and exit")
     parser.add_argument("--out", help="sweep directory (default runs/sweeps/<name>)")
+    parser.add_argument("--seeds", help="comma-separated seeds replacing the file's, e.g. 0,1,2")
     parser.add_argument("--cpu-per-trial", type=float, help="CPUs each trial reserves (default: the file's)")
     args = parser.parse_args(argv)
     try:
         spec = load_sweep(args.sweep)
         if args.cpu_per_trial:
             spec = dataclasses.replace(spec, cpu_per_trial=args.cpu_per_trial)
+        if args.seeds:
+            try:
+                seeds = tuple(int(s) for s in args.seeds.split(","))
+            except ValueError:
+                raise ConfigError(f"--seeds {args.seeds!r}: expected comma-separated ints") from None
+            spec = dataclasses.replace(spec, search=dataclasses.replace(spec.search, seeds=seeds))
         base_path = args.base or spec.base
         base_layers = [(str(base_path), read_yaml(resolve_path(base_path)))]
         base_layers += override_layers(args.overrides)
@@ -523,7 +539,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    sweep_dir = Path(args.out) if args.out else resolve_path(base_cfg.output_dir) / "sweeps" / spec.name
+    sweep_dir = Path(args.out) if args.out else default_sweep_dir(spec, base_cfg)
     if args.dry_run:
         print(f"sweep {spec.name}: base {base_path}, metric {spec.metric.name} ({spec.metric.mode}), "
               f"search {spec.search.algorithm}")

@@ -68,7 +68,7 @@ def test_sweep_runs_trials_tracks_them_and_resumes(tmp_path, mlflow_uri, ray_loc
 
     args = _args(tmp_path, mlflow_uri)
     assert sweep_main(args) == 0
-    sweep_dir = tmp_path / "runs" / "sweeps" / "tiny_mask"
+    (sweep_dir,) = (tmp_path / "runs" / "sweeps" / "tiny_mask").glob("playtable_smoke_*")
     results = json.loads((sweep_dir / "results.json").read_text())
     assert len(results["rows"]) == 2
     assert {r["params"]["model.mgf.mask_ratio"] for r in results["rows"]} == {0.5, 1.0}

@@ -74,6 +74,11 @@ def write_checkpoint(
     return final
 
 
+def step_of(ckpt: Path) -> int:
+    """The global step a checkpoint directory was written at (from its `step_N` name)."""
+    return int(ckpt.name.split("_")[-1])
+
+
 def latest_checkpoint(ckpt_root: Path) -> Path | None:
     """The newest complete checkpoint directory under `ckpt_root`, if any."""
     marker = ckpt_root / LATEST

@@ -322,7 +322,7 @@ def _tune_callback(tracker, parent_id: str, sweep_dir: Path, base_layers: list, 
                    seeds: list[int]):
     from ray import tune
 
-    from platform.tracking import log_run_record
+    from platform.tracking import log_checkpoint, log_run_record
 
     runs_file = sweep_dir / "mlflow_runs.json"
 
@@ -367,7 +367,7 @@ def _tune_callback(tracker, parent_id: str, sweep_dir: Path, base_layers: list, 
                 if (run_dir / name).is_file():
                     tracker.log_artifact(run_id, run_dir / name)
             if result.get("checkpoint") and Path(result["checkpoint"]).is_dir():
-                tracker.log_artifact(run_id, result["checkpoint"], "checkpoint")
+                log_checkpoint(tracker, run_id, result["checkpoint"])
             tracker.end_run(run_id, "FINISHED")
 
         def on_trial_error(self, iteration, trials, trial, **info) -> None:

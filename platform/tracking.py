@@ -107,6 +107,16 @@ class Tracker:
         self.client.set_terminated(run_id, status=status)
 
 
+CHECKPOINT_FILES = ("policy.pt", "config.yaml", "stats.json")  # enough to act; no optimiser
+
+
+def log_checkpoint(tracker: Tracker, run_id: str, ckpt_dir: str | Path) -> None:
+    """Upload the parts of a checkpoint that `load_policy` needs, under `checkpoint/`."""
+    for name in CHECKPOINT_FILES:
+        if (Path(ckpt_dir) / name).is_file():
+            tracker.log_artifact(run_id, Path(ckpt_dir) / name, "checkpoint")
+
+
 def tracker_for(cfg) -> Tracker:
     """The tracker an ExperimentConfig asks for."""
     return Tracker(cfg.tracking.resolved_uri(), cfg.tracking.experiment)

@@ -92,7 +92,7 @@ def train(
     import torch
 
     from models.registry import build_policy
-    from platform.checkpoint import latest_checkpoint
+    from platform.checkpoint import latest_checkpoint, step_of
     from platform.module import PolicyModule, StepBatches
 
     if cfg.train.num_threads > 0:
@@ -112,7 +112,7 @@ def train(
     last = latest_checkpoint(run_dir / "checkpoints")
     if resume and last is not None and (last / "trainer.ckpt").is_file():
         ckpt_path = str(last / "trainer.ckpt")
-        start_step = int(torch.load(ckpt_path, map_location="cpu", weights_only=False)["global_step"])
+        start_step = step_of(last)
         print(f"[train] resuming from {last} at step {start_step}", flush=True)
     elif resume:
         print(f"[train] --resume: no checkpoint in {run_dir / 'checkpoints'}, starting fresh")
@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = cli_config(args.config, args.overrides)
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
 
-    from platform.tracking import log_run_record, tracker_for
+    from platform.tracking import log_checkpoint, log_run_record, tracker_for
 
     tracker = tracker_for(cfg)
     run_id_file = run_dir / "mlflow_run_id"
@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         if "metrics" in result:
             tracker.log_metrics(run_id, _numeric(result["metrics"]), cfg.train.max_steps)
-        tracker.log_artifact(run_id, result["checkpoint"], "checkpoint")
+        log_checkpoint(tracker, run_id, result["checkpoint"])
     except BaseException:
         tracker.end_run(run_id, "FAILED")
         raise

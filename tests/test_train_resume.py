@@ -62,3 +62,25 @@ def test_resume_after_a_crash_matches_an_uninterrupted_run(dataset, tmp_path):
     for part in ("weights", "ema"):
         for name in a[part]:
             torch.testing.assert_close(b[part][name], a[part][name], rtol=0, atol=1e-6)
+
+
+def test_train_cli_records_one_mlflow_run_with_config_and_checkpoint(dataset, tmp_path, mlflow_uri):
+    from mlflow.tracking import MlflowClient
+
+    from platform.train import main
+
+    sets = ["data.benchmark=calvin", f"data.calvin.path={dataset}", "model.image_size_static=32",
+            "model.image_size_gripper=32", "model.mgf.image_size=32", "model.mgf.patch_size=8",
+            "train.max_steps=2", "train.batch_vis=2", "train.batch_lang=2", "train.log_every=1",
+            f"tracking.uri={mlflow_uri}", "name=cli_run"]
+    args = ["configs/playtable_smoke.yaml", "--no-eval", "--run-dir", str(tmp_path / "run")]
+    assert main(args + [a for s in sets for a in ("--set", s)]) == 0
+    run_id = (tmp_path / "run" / "mlflow_run_id").read_text().strip()
+    client = MlflowClient(mlflow_uri)
+    run = client.get_run(run_id)
+    assert run.info.status == "FINISHED"
+    assert run.data.params["train.max_steps"] == "2" and run.data.params["policy"] == "mdt"
+    assert len(client.get_metric_history(run_id, "train/loss")) == 2
+    assert {a.path for a in client.list_artifacts(run_id, "checkpoint")} == {
+        "checkpoint/policy.pt", "checkpoint/config.yaml", "checkpoint/stats.json"}
+    assert (tmp_path / "run" / "config.yaml").is_file()

@@ -90,3 +90,41 @@ def test_collector_writes_a_tiny_split_in_calvin_layout(tmp_path):
     assert stats["robot_obs"][0]["_target_"] == "calvin_agent.utils.transforms.NormalizeVector"
     assert len(stats["robot_obs"][0]["mean"]) == 15 and len(stats["scene_obs"][0]["std"]) == 24
     assert len(stats["act_min_bound"]) == 7 and len(stats["act_max_bound"]) == 7
+
+
+@pytest.mark.slow
+def test_home_returns_start_tasks_near_the_reset_pose_and_dart_noise_keeps_labels_clean(tmp_path):
+    from platform.envs.playtable.collector import collect_part
+
+    cfg = PlayTableConfig(image_size_static=32, image_size_gripper=32)
+    plain = collect_part(tmp_path / "a", cfg, seed=5, n_frames=400, start_frame_id=0)
+    noisy = collect_part(tmp_path / "b", cfg, seed=5, n_frames=400, start_frame_id=0,
+                         home_prob=1.0, action_noise=0.3)
+    assert noisy.task_segments, "the noisy expert must still complete tasks"
+
+    def frame(d, i):
+        return np.load(d / f"episode_{i:07d}.npz")
+
+    home = frame(tmp_path / "b", 0)["robot_obs"][:3]
+    starts = [s for s, _, _ in noisy.task_segments[1:]]
+    near = [s for s in starts if np.abs(frame(tmp_path / "b", s)["robot_obs"][:3] - home).max() < 0.05]
+    assert near, "with home_prob=1 later tasks start near the reset pose"
+    # DART: executed actions are noisy, so replaying the recorded (clean) labels diverges ...
+    f0 = [frame(tmp_path / "b", i)["robot_obs"] for i in range(60)]
+    labels = np.stack([frame(tmp_path / "b", i)["rel_actions"] for i in range(60)])
+    assert np.all(np.abs(labels) <= 1.0) and set(np.unique(labels[:, 6])) <= {-1.0, 1.0}
+    env = PlayTableEnv(cfg)
+    env.reset(state={"robot_obs": f0[0], "scene_obs": frame(tmp_path / "b", 0)["scene_obs"]}, render=False)
+    for a in labels[:59]:
+        obs, _ = env.step(a, render=False)
+    env.close()
+    assert np.abs(obs["robot_obs"][:3] - f0[59][:3]).max() > 1e-4
+    # ... while without noise the labels replay the recorded motion closely.
+    g = [frame(tmp_path / "a", i) for i in range(60)]
+    env = PlayTableEnv(cfg)
+    env.reset(state={"robot_obs": g[0]["robot_obs"], "scene_obs": g[0]["scene_obs"]}, render=False)
+    for f in g[:59]:
+        obs, _ = env.step(f["rel_actions"], render=False)
+    env.close()
+    assert np.abs(obs["robot_obs"][:3] - g[59]["robot_obs"][:3]).max() < 2e-3
+    assert plain.n_frames == noisy.n_frames == 400

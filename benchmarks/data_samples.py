@@ -12,9 +12,9 @@ import argparse
 import tempfile
 import time
 from pathlib import Path
+
 from platform.data.batching import PlayBatchSampler
 from platform.data.calvin import CalvinDataConfig, CalvinDataset
-
 from tests.fixtures.calvin_official import write_official_calvin_split
 
 

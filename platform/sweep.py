@@ -433,8 +433,15 @@ def run_sweep(spec: SweepSpec, base_layers: list, source: str, sweep_dir: Path, 
         if spec.search.algorithm == "optuna":
             from ray.tune.search.optuna import OptunaSearch
 
-            search_alg = OptunaSearch(metric=spec.metric.name, mode=spec.metric.mode,
-                                      seed=spec.search.sampler_seed)
+            class FinalOnlyOptunaSearch(OptunaSearch):
+                """Optuna sees each trial's final metric only: intermediate reports are training
+                curves without the eval metric (and nothing here prunes)."""
+
+                def on_trial_result(self, trial_id: str, result: dict) -> None:
+                    return None
+
+            search_alg = FinalOnlyOptunaSearch(metric=spec.metric.name, mode=spec.metric.mode,
+                                               seed=spec.search.sampler_seed)
             num_samples = spec.search.num_samples
         tuner = tune.Tuner(
             tune.with_resources(tune.with_parameters(run_trial, ctx=ctx), {"cpu": spec.cpu_per_trial}),

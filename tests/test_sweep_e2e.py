@@ -48,10 +48,15 @@ def test_dry_run_lists_every_trial_without_running(tmp_path):
     assert "3 trials" in out.stdout and "mask_ratio=0.75" in out.stdout
 
 
-def test_every_shipped_sweep_file_validates():
+def test_every_shipped_sweep_file_validates_against_its_base_config():
+    from platform.config import read_yaml, resolve_path
+    from platform.sweep import validate_params
+
     for path in sorted((PROJECT_ROOT / "sweeps").glob("*.yaml")):
         spec = load_sweep(path)
         assert spec.params, path
+        trials = validate_params(spec, [(spec.base, read_yaml(resolve_path(spec.base)))], str(path))
+        assert spec.search.algorithm == "optuna" or len(trials) >= 3, path
 
 
 def test_sweep_file_with_unknown_param_key_stops_before_running(tmp_path, capsys):
@@ -99,3 +104,22 @@ def test_sweep_runs_trials_tracks_them_and_resumes(tmp_path, mlflow_uri, ray_loc
     assert sweep_main(args) == 0
     assert [p.stat().st_mtime for p in ckpts] == mtimes
     assert (sweep_dir / "mlflow_parent_run_id").read_text().strip() == parent_id
+
+
+def test_the_same_file_format_drives_an_optuna_search(tmp_path, mlflow_uri, ray_local):
+    path = tmp_path / "opt.yaml"
+    path.write_text(yaml.safe_dump({
+        "name": "tiny_optuna", "base": "configs/playtable_smoke.yaml",
+        "metric": {"name": "eval/avg_len", "mode": "max"},
+        "search": {"algorithm": "optuna", "num_samples": 2, "seeds": [0], "sampler_seed": 1},
+        "params": {"model.mgf.weight": {"loguniform": [0.01, 1.0]}, "model.cla.enabled": {"choice": [True, False]}},
+    }))
+    sets = TINY + [f"data.root={tmp_path / 'data'}", f"output_dir={tmp_path / 'runs'}", f"tracking.uri={mlflow_uri}"]
+    assert sweep_main([str(path)] + [a for s in sets for a in ("--set", s)]) == 0
+    (sweep_dir,) = (tmp_path / "runs" / "sweeps" / "tiny_optuna").glob("playtable_smoke_*")
+    rows = json.loads((sweep_dir / "results.json").read_text())["rows"]
+    assert len(rows) == 2
+    for row in rows:
+        assert 0.01 <= row["params"]["model.mgf.weight"] <= 1.0
+        assert row["params"]["model.cla.enabled"] in (True, False)
+        assert "eval/avg_len" in row["metrics"]

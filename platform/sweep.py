@@ -208,6 +208,7 @@ def run_trial(config: dict, ctx: dict) -> None:
     """
     from ray import tune
 
+    from platform.files import atomic_write_text
     from platform.train import run_experiment
 
     params = {k: _plain(v) for k, v in config["params"].items()}
@@ -232,9 +233,7 @@ def run_trial(config: dict, ctx: dict) -> None:
             )
             final = {k: v for k, v in result["metrics"].items() if k != "details"}
             final.update(step=cfg.train.max_steps, run_dir=str(run_dir), checkpoint=result["checkpoint"])
-            tmp = done_file.with_suffix(".tmp")
-            tmp.write_text(json.dumps(final, indent=1))
-            os.replace(tmp, done_file)
+            atomic_write_text(done_file, json.dumps(final, indent=1))
         finals.append(final)
     report = dict(finals[-1])
     if len(finals) > 1:  # optuna over several seeds: the objective is the seed mean

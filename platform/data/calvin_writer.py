@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import io
-import os
-import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 import yaml
+
+from platform.files import atomic_write_bytes
 
 FRAME_KEYS = {"rgb_static": np.uint8, "rgb_gripper": np.uint8, "actions": np.float32,
               "rel_actions": np.float32, "robot_obs": np.float32, "scene_obs": np.float32}
@@ -22,20 +22,11 @@ def frame_path(split_dir: Path, frame_id: int) -> Path:
     return Path(split_dir) / f"episode_{frame_id:07d}.npz"
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    """Write bytes via a temp file in the same folder + os.replace."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
 def _atomic_npy(path: Path, arr: object) -> None:
     """np.save to bytes, then atomic write (pickled objects allowed, as CALVIN does)."""
     buf = io.BytesIO()
     np.save(buf, arr, allow_pickle=True)
-    _atomic_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 class StatsAccumulator:
@@ -158,7 +149,7 @@ def write_split_metadata(split_dir: Path, segments: Sequence[tuple[int, int]],
              "scene_obs": _normalize_entry(stats_sums["scene_obs"]),
              "act_min_bound": [float(x) for x in stats_sums["actions"]["min"]],
              "act_max_bound": [float(x) for x in stats_sums["actions"]["max"]]}
-    _atomic_bytes(split_dir / "statistics.yaml", yaml.safe_dump(stats, sort_keys=False).encode())
+    atomic_write_bytes(split_dir / "statistics.yaml", yaml.safe_dump(stats, sort_keys=False).encode())
     texts = [a[3] for a in annotations]
     if embed_text is not None and texts:
         emb = np.asarray(embed_text(texts), dtype=np.float32)

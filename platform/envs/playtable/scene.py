@@ -8,12 +8,13 @@ world frame (robot base at (-0.34, -0.46, 0.24)), but every shape and number her
 from __future__ import annotations
 
 import hashlib
-import os
 import re
 import tempfile
 from pathlib import Path
 
 import pybullet_data
+
+from platform.files import atomic_write_text
 
 # CALVIN's robot base position (calvin.md section 3); the desk is built around it.
 ROBOT_BASE_POS = (-0.34, -0.46, 0.24)
@@ -58,20 +59,12 @@ def asset_dir(override: str = "") -> Path:
     return d
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    """Write text to path via a temp file + os.replace, so parallel workers never see half a file."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def _cached(name: str, text: str, override: str) -> Path:
     """Store text under a content-hashed name and return its path (reused if present)."""
     h = hashlib.sha1(text.encode()).hexdigest()[:10]
     path = asset_dir(override) / f"{name}_{h}.urdf"
     if not path.exists():
-        _write_atomic(path, text)
+        atomic_write_text(path, text)
     return path
 
 

@@ -30,14 +30,12 @@ def _embed_text_fn(cfg: ExperimentConfig):
 
 
 def _collect_split(split_dir: Path, cfg: ExperimentConfig, n_frames: int, seed: int, parallel: bool) -> dict:
-    from platform.envs.playtable.collector import collect_part, finalize_split, part_stride
+    from platform.envs.playtable.collector import collect_part, finalize_split, part_ranges
 
     coll = cfg.data.collect
-    n_parts = max(1, coll.parts)
-    stride = part_stride(n_frames, n_parts)  # part i writes frame ids [i * stride, ...)
-    args = [(split_dir, cfg.env, seed * 1000 + i, min(stride, n_frames - i * stride), i * stride,
+    args = [(split_dir, cfg.env, seed * 1000 + i, n, start,
              coll.tasks_per_episode, coll.home_prob, coll.action_noise)
-            for i in range(n_parts) if n_frames - i * stride > 0]
+            for i, (start, n) in enumerate(part_ranges(n_frames, coll.parts))]
     t0 = time.time()
     if parallel and len(args) > 1:
         import ray

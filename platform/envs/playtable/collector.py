@@ -180,9 +180,10 @@ def finalize_split(split_dir: Path, parts: list[PartResult], lang_fraction: floa
             "seconds": seconds, "frames_per_s": total / max(seconds, 1e-9)}
 
 
-def part_stride(n_frames: int, n_parts: int) -> int:
-    """Frame-id stride between parts: part i writes ids [i * stride, i * stride + its n_frames)."""
-    return int(math.ceil(n_frames / n_parts))
+def part_ranges(n_frames: int, n_parts: int) -> list[tuple[int, int]]:
+    """(start_frame_id, n_frames) of each part: contiguous ids from 0, ceil(n / parts) apiece."""
+    stride = int(math.ceil(n_frames / n_parts))
+    return [(start, min(stride, n_frames - start)) for start in range(0, n_frames, stride)]
 
 
 def collect_split(split_dir: Path, cfg: PlayTableConfig, n_frames: int, seed: int, n_parts: int = 1,
@@ -191,13 +192,7 @@ def collect_split(split_dir: Path, cfg: PlayTableConfig, n_frames: int, seed: in
     """Collect n_frames in n_parts sequential parts (contiguous ids from 0) and finalize the split."""
     if n_frames < 1 or n_parts < 1:
         raise ValueError(f"n_frames and n_parts must be >= 1, got {n_frames}, {n_parts}")
-    stride = part_stride(n_frames, n_parts)
-    parts = []
-    for i in range(n_parts):
-        start = i * stride
-        n = min(stride, n_frames - start)
-        if n <= 0:
-            break
-        parts.append(collect_part(Path(split_dir), cfg, seed * 1_000_003 + i, n, start, tasks_per_episode,
-                                  home_prob, action_noise))
+    parts = [collect_part(Path(split_dir), cfg, seed * 1_000_003 + i, n, start, tasks_per_episode,
+                          home_prob, action_noise)
+             for i, (start, n) in enumerate(part_ranges(n_frames, n_parts))]
     return finalize_split(Path(split_dir), parts, lang_fraction, seed, embed_text)

@@ -86,11 +86,14 @@ def evaluate_checkpoint(ckpt: str | Path, cfg: ExperimentConfig | None = None, u
     from platform.checkpoint import load_policy
 
     policy, saved = load_policy(ckpt)
-    cfg = cfg or saved
+    return evaluate_policy(policy, cfg or saved, use_ray=use_ray)
+
+
+def evaluate_policy(policy, cfg: ExperimentConfig, use_ray: bool = True) -> dict:
+    """Run the protocol, print the metrics; return them with the per-chain `details`."""
     result = run_protocol(policy, cfg, use_ray=use_ray)
-    metrics = result["metrics"]
-    _print_metrics(metrics)
-    return {**metrics, "details": result["chains"]}
+    _print_metrics(result["metrics"])
+    return {**result["metrics"], "details": result["chains"]}
 
 
 def _print_metrics(metrics: dict) -> None:
@@ -122,9 +125,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg = finalize(load_config(args.untrained, args.overrides))
             torch.manual_seed(cfg.seed)
             policy = build_policy(cfg.policy, cfg.model)
-            result = run_protocol(policy, cfg, use_ray=not args.no_ray)
-            result = {**result["metrics"], "details": result["chains"]}
-            _print_metrics(result)
+            result = evaluate_policy(policy, cfg, use_ray=not args.no_ray)
         elif args.checkpoint:
             from platform.checkpoint import resolve_checkpoint_dir
             from platform.config import build_config, override_layers, read_yaml

@@ -458,12 +458,22 @@ def resolve_path(path: str) -> Path:
     return p if p.is_absolute() else PROJECT_ROOT / p
 
 
+# Bumped whenever the 34-task table's scene or expert changes what it collects, so that stale
+# datasets are not reused (2: button and LED moved, slow push ends). The 8-task table's data
+# stayed bit-identical through those changes (800 frames compared against the previous
+# commit), so its key keeps its old form and existing datasets stay valid.
+PLAYTABLE_34_LAYOUT = 2
+
+
 def playtable_dataset_dir(cfg: ExperimentConfig) -> Path:
     """Where the play-table dataset for this env + collection config lives (content-addressed)."""
     import hashlib
     import json
 
-    key = json.dumps({"env": to_dict(cfg.env), "collect": to_dict(cfg.data.collect)}, sort_keys=True)
+    key_fields = {"env": to_dict(cfg.env), "collect": to_dict(cfg.data.collect)}
+    if cfg.env.task_set == "all":
+        key_fields["layout"] = PLAYTABLE_34_LAYOUT
+    key = json.dumps(key_fields, sort_keys=True)
     digest = hashlib.sha1(key.encode()).hexdigest()[:10]
     return resolve_path(cfg.data.root) / f"playtable_{digest}"
 

@@ -241,7 +241,7 @@ def _synthetic_info(drawer: float = 0.0, led: int = 0, red_x: float = 0.0) -> di
             "robot": {"contacts": []}}
 
 
-def test_windows_are_labelled_only_when_exactly_one_task_happened_in_them():
+def test_windows_are_labelled_as_calvins_annotator_does():
     from platform.envs.playtable.collector import label_window
 
     # frames 0-9: drawer opens (done by frame 6); frames 10-19: red block pushed right (done by 16)
@@ -258,6 +258,10 @@ def test_windows_are_labelled_only_when_exactly_one_task_happened_in_them():
     # windows are at most 64 frames long and start no earlier than the task
     long = [_synthetic_info()] * 100 + [_synthetic_info(led=1)]
     assert label_window(long, 5, 100, "turn_on_led", oracle) == (37, 100)
+    # CALVIN's other clause: a task already done 16 frames before the window's end is no label
+    late = [_synthetic_info()] * 10 + [_synthetic_info(led=1)] * 30
+    assert label_window(late, 0, 25, "turn_on_led", oracle) == (0, 25)  # done at 10 > 25 - 16
+    assert label_window(late, 0, 26, "turn_on_led", oracle) is None  # done at 10 = 26 - 16
 
 
 def test_writer_writes_calvin_npz_and_metadata(tmp_path):

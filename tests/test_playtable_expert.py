@@ -173,3 +173,19 @@ def test_34_task_collector_labels_block_tasks_with_exactly_one_task_windows(tmp_
         assert 0 <= we - ws < 64
         assert any(s <= ws and we <= e for s, e in res.segments)
         assert any(s <= ws <= c <= we and t == task for s, c, t in res.task_segments)
+
+
+# official chains (seed 0) the expert once failed, each for a different reason: a block landing
+# deep in the drawer (50), an IK stall into the cabinet (56, 161), the button housing or LED in
+# a push's way (57, 261, 352, 924), the switch rail (92), a stack beside the button (16), a
+# wrist turn after the drawer (419), a neighbour and the door handle (501)
+ONCE_FAILED_CHAINS = (16, 50, 56, 57, 92, 161, 261, 352, 419, 501, 924)
+
+
+@pytest.mark.slow
+def test_expert_completes_official_chains_it_once_failed(env34):
+    from platform.envs.playtable.trials import run_official_chain
+
+    results = {i: run_official_chain(env34, ScriptedExpert(env34), i) for i in ONCE_FAILED_CHAINS}
+    failed = {i: r for i, r in results.items() if r[1] is not None}
+    assert not failed, failed

@@ -27,6 +27,9 @@ FINGER_REACH = 0.035  # TCP to the face it pushes: half a block plus the finger 
 ROTATE_BY = np.radians(75)  # past CALVIN's 60 degree threshold, with room for slip
 PUSH_BY = 0.135  # past CALVIN's 0.1 m threshold
 DEFAULT_MAX_STEPS = 200
+SLOW_LAST2, SLOW_LAST3 = 0.04, 0.06  # push_into_drawer: slow ends land the block near the desk
+SWITCH_RAIL_X = (0.065, 0.225)  # scene.py's switch rail, which the knob slides along
+HANDLE_CLEAR_X = 0.10 + 0.0075 + 0.015  # hand half length, handle bar half width, margin
 MAX_STEPS = {"push_into_drawer": 320, "unstack_block": 240, "stack_block": 260, "place_in_slider": 240,
              "place_in_drawer": 240}
 
@@ -42,6 +45,7 @@ class Waypoint:
     stall_ok: bool = False
     yaw: float | None = None  # hand yaw; None keeps the canonical top-down orientation
     hold: int = 0  # steps to stay here at least (let the gripper close or open)
+    speed: float = 1.0  # scales the expert's speed toward this waypoint
 
 
 Plan = list  # of Waypoint or Callable[[], list]
@@ -89,10 +93,9 @@ def clear_grasp_yaw(env, block: str, pos: np.ndarray, block_yaw: float) -> float
 
 def _drawer_grasp_yaw(env, pos: np.ndarray, block_yaw: float) -> float:
     """The face-aligned hand yaw whose open fingertips stay farthest from the drawer's walls."""
-    dx, dy, _ = S.DRAWER_ORIGIN
-    q = env._joint("base__drawer")
+    dx = S.DRAWER_ORIGIN[0]
     (tx0, tx1), _ = S.DRAWER_TRAY_XY
-    x_walls, y_front = (dx + tx0, dx + tx1), dy - q + 0.005
+    x_walls, y_front = (dx + tx0, dx + tx1), _drawer_front_y(env)
 
     def clearance(yaw: float) -> float:
         axis = np.array([np.sin(yaw), -np.cos(yaw)])
@@ -102,6 +105,11 @@ def _drawer_grasp_yaw(env, pos: np.ndarray, block_yaw: float) -> float:
     first = grasp_yaw(block_yaw)
     second = first - np.pi / 2 if first > CANON_YAW else first + np.pi / 2
     return first if clearance(first) >= min(0.02, clearance(second)) else second
+
+
+def _drawer_front_y(env) -> float:
+    """World y of the inside of the drawer's front panel."""
+    return S.DRAWER_ORIGIN[1] - env._joint("base__drawer") + 0.005
 
 
 def _carry(env, xy: np.ndarray, z_travel: float, yaw: float) -> Plan:
@@ -174,8 +182,10 @@ def plan_rotate(env, block: str, direction: float, rng: np.random.Generator) -> 
         Waypoint(down, CLOSE, tol=0.008, yaw=turned, stall_ok=True)] + _release(down, turned, 0.10)
 
 
-def _push_leg(start_block: np.ndarray, axis: int, direction: float, distance: float, yaw: float) -> Plan:
-    """Closed fingers behind the block along `axis`, push it `distance`, back off and rise."""
+def _push_leg(start_block: np.ndarray, axis: int, direction: float, distance: float, yaw: float,
+              slow_last: float = 0.0) -> Plan:
+    """Closed fingers behind the block along `axis`, push it `distance`, back off and rise;
+    the last `slow_last` metres at a third of the speed, so the block does not slide on."""
     z = start_block[2] - PUSH_DEPTH
     back = np.zeros(3)
     back[axis] = -direction
@@ -185,27 +195,66 @@ def _push_leg(start_block: np.ndarray, axis: int, direction: float, distance: fl
     e = start_block.copy()
     e[2] = z
     e = e + back * FINGER_REACH - back * distance
+    push = [Waypoint(e, CLOSE, tol=0.008, yaw=yaw, stall_ok=True, max_steps=50)]
+    if slow_last > 0.0:
+        push = [Waypoint(e + back * min(slow_last, distance), CLOSE, tol=0.01, yaw=yaw, stall_ok=True,
+                         max_steps=50),
+                Waypoint(e, CLOSE, tol=0.008, yaw=yaw, stall_ok=True, max_steps=50, speed=0.35)]
     return [Waypoint(s + _v(0, 0, 0.08), CLOSE, tol=0.015, yaw=yaw, max_steps=60),
-            Waypoint(s, CLOSE, tol=0.006, yaw=yaw),
-            Waypoint(e, CLOSE, tol=0.008, yaw=yaw, stall_ok=True, max_steps=50),
+            Waypoint(s, CLOSE, tol=0.006, yaw=yaw)] + push + [
             Waypoint(e + back * 0.015, CLOSE, tol=0.01, yaw=yaw),
             Waypoint(e + back * 0.015 + _v(0, 0, 0.08), CLOSE, tol=0.02, yaw=yaw)]
 
 
 def plan_push(env, block: str, direction: float, rng: np.random.Generator) -> Plan:
-    """Push the block along x by 13.5 cm with the closed fingers side by side (hand yaw 0)."""
+    """Push the block along x by 13.5 cm with the closed fingers side by side (hand yaw 0); the
+    slow end keeps it from sliding on toward its neighbours or the button."""
     pos, _ = block_pose(env, block)
     pos = pos + _v(0, rng.uniform(-0.004, 0.004), 0)
-    return _push_leg(pos, 0, direction, PUSH_BY + rng.uniform(0, 0.01), CANON_YAW)
+    return _push_leg(pos, 0, direction, PUSH_BY + rng.uniform(0, 0.01), CANON_YAW, slow_last=SLOW_LAST2)
+
+
+def _lane_entry_x(env, x: float) -> float | None:
+    """None if a block at x can be pushed straight toward the robot into push_into_drawer's
+    lane; else the nearest x (desk-wide) where it can: clear of the button housing and the
+    switch rail (plus a block's half diagonal) and of the door handle (plus the hand)."""
+    reach = H * np.sqrt(2) + 0.01
+    bx = env.button_origin[0]
+    blocked = [(bx - 0.04 - reach, bx + 0.04 + reach), (SWITCH_RAIL_X[0] - reach, SWITCH_RAIL_X[1] + reach)]
+    hx = env.link_pose("slide_link")[0][0] + S.SLIDE_HANDLE_OFFSET[0]
+    handle = (hx - HANDLE_CLEAR_X, hx + HANDLE_CLEAR_X)
+
+    def inside(v: float, spans: list[tuple[float, float]]) -> bool:
+        return any(lo < v < hi for lo, hi in spans)
+
+    if not inside(x, blocked):
+        return None
+    edges = sorted({e + d for lo, hi in blocked + [handle] for e, d in ((lo, -0.005), (hi, 0.005))})
+    ok = [e for e in edges if not inside(e, blocked + [handle]) and S.DESK_XY[0][0] + 0.08 < e < S.DESK_XY[0][1] - 0.08]
+    return min(ok, key=lambda e: abs(e - x))
 
 
 def plan_push_into_drawer(env, rng: np.random.Generator) -> Plan:
     """Push the table block in front of the drawer (toward the robot), along x past the switch,
-    then off the desk front edge into the open drawer: three pushes."""
+    then off the desk front edge into the open drawer: three pushes (four when the block is in
+    line with the button). The last two pushes end slowly, so the block stops where it should
+    and tips into the drawer near the desk rather than tumbling to the front panel."""
     so = env.get_scene_obs()
     table = [b for b in T.BLOCK_NAMES if T.block_location(so, b) == "table"]
     block = min(table or T.BLOCK_NAMES, key=lambda b: abs(block_pose(env, b)[0][0] - S.DRAWER_DROP_X))
     lane_y = -0.16  # between the switch rail (y > -0.115) and the desk edge (y = -0.20)
+
+    def leg0() -> Plan:
+        # a block in line with the button housing or the switch rail would jam on it in leg 1:
+        # push it along x clear of both first, and of the sliding door's handle bar, which the
+        # hand would hit going down behind the block for leg 1
+        pos, _ = block_pose(env, block)
+        if pos[1] <= lane_y + 0.012:
+            return []
+        x = _lane_entry_x(env, pos[0])
+        if x is None:
+            return []
+        return _push_leg(pos, 0, float(np.sign(x - pos[0])), abs(x - pos[0]), CANON_YAW)
 
     def leg1() -> Plan:
         pos, _ = block_pose(env, block)
@@ -218,15 +267,15 @@ def plan_push_into_drawer(env, rng: np.random.Generator) -> Plan:
         d = S.DRAWER_DROP_X - pos[0]
         if abs(d) < 0.012:
             return []
-        return _push_leg(pos, 0, float(np.sign(d)), abs(d) - 0.008, CANON_YAW)  # blocks slide on a bit
+        return _push_leg(pos, 0, float(np.sign(d)), abs(d) - 0.008, CANON_YAW, slow_last=SLOW_LAST2)
 
     def leg3() -> Plan:
         pos, _ = block_pose(env, block)
         # just past the edge: the block tips over and drops without flying to the far wall
-        legs = _push_leg(pos, 1, -1.0, pos[1] - (S.DESK_XY[1][0] - 0.04), CANON_YAW)
-        return legs[:3] + [Waypoint(legs[2].pos + _v(0, 0, 0.12), CLOSE, tol=0.02, yaw=CANON_YAW)]
+        legs = _push_leg(pos, 1, -1.0, pos[1] - (S.DESK_XY[1][0] - 0.04), CANON_YAW, slow_last=SLOW_LAST3)
+        return legs[:-2] + [Waypoint(legs[-3].pos + _v(0, 0, 0.12), CLOSE, tol=0.02, yaw=CANON_YAW)]
 
-    return [leg1, leg2, leg3]
+    return [leg0, leg1, leg2, leg3]
 
 
 def plan_lift(env, block: str, source: str, rng: np.random.Generator) -> Plan:
@@ -235,9 +284,10 @@ def plan_lift(env, block: str, source: str, rng: np.random.Generator) -> Plan:
     gy = clear_grasp_yaw(env, block, pos, yaw)
     if source == "drawer":
         gy = _drawer_grasp_yaw(env, pos, yaw)
-    if source == "drawer" and pos[1] > -0.30:
-        # near the desk's front edge the 20 cm wide hand must stay nearly parallel to it; the
-        # closing fingers turn the cube into line
+    if source == "drawer" and (pos[1] > -0.30 or pos[1] < _drawer_front_y(env) + 0.065):
+        # near the desk's front edge or the drawer's front panel the 20 cm wide hand must stay
+        # nearly parallel to it; the closing fingers turn the cube into line (a cube at 45
+        # degrees spans 7.1 cm, inside the 8 cm finger opening)
         gy = CANON_YAW + float(np.clip(grasp_yaw(yaw) - CANON_YAW, -0.15, 0.15))
     if source == "slider":
         out = [Waypoint(_v(pos[0], pos[1] - 0.1, Z_CABINET), OPEN, tol=0.02, yaw=gy, max_steps=60)]

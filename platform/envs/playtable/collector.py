@@ -21,6 +21,7 @@ from platform.envs.playtable.expert import ScriptedExpert
 from platform.envs.playtable.language import TRAIN_INSTRUCTIONS
 
 WINDOW_MAX = 64  # CALVIN's annotation window length (lang_ann.yaml: min = max = 64)
+DONE_BEFORE_END = 16  # CALVIN's annotator: a task already done this many frames before the end is no label
 PROGRESS_EVERY = 1000  # frames between progress lines of a part
 WINDOW_TAIL = (1, 5)  # frames a window extends past the first frame showing success
 
@@ -63,12 +64,18 @@ def label_window(infos: Sequence[dict], task_start: int, window_end: int, task: 
     """The labelled window (ws, window_end) of a task that started at task_start, or None.
 
     The window is at most WINDOW_MAX frames and starts no earlier than the task. As CALVIN's
-    annotator does, it gets a label only when exactly one task happened in it: the oracle,
-    judged between its first and last frame (`infos[ws]`, `infos[window_end]`), finds {task}.
+    annotator does (calvin.md 1.3), it gets a label only when exactly one task happened in it
+    (the oracle, judged between its first and last frame, finds {task}) and that task was not
+    already done DONE_BEFORE_END frames before the window's end.
     """
     ws = max(task_start, window_end - WINDOW_MAX + 1)
     got = oracle.get_task_info(infos[ws], infos[window_end])
-    return (ws, window_end) if got == {task} else None
+    if got != {task}:
+        return None
+    early = window_end - DONE_BEFORE_END
+    if early > ws and task in oracle.get_task_info(infos[ws], infos[early]):
+        return None
+    return ws, window_end
 
 
 def collect_part(split_dir: Path, cfg: PlayTableConfig, seed: int, n_frames: int, start_frame_id: int,

@@ -61,6 +61,7 @@ class PlayTableEnv(EnvAdapter):
             p.createVisualShape(p.GEOM_BOX, halfExtents=[2, 2, 0.001], rgbaColor=[0.6, 0.6, 0.6, 1],
                                 physicsClientId=c), physicsClientId=c)
         self.all_tasks = self.cfg.task_set == "all"
+        self.button_origin = np.array(S.button_origin(self.all_tasks))
         self.table = p.loadURDF(str(S.table_urdf_path(self.cfg.asset_dir, open_cabinet=self.all_tasks)),
                                 useFixedBase=True,
                                 physicsClientId=c)

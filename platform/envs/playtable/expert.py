@@ -12,7 +12,7 @@ from platform.envs.playtable import block_plans as BP
 from platform.envs.playtable import scene as S
 from platform.envs.playtable.block_plans import Waypoint
 from platform.envs.playtable.env import PlayTableEnv, _wrap
-from platform.envs.playtable.tasks import ARTICULATED_TASKS
+from platform.envs.playtable.tasks import ARTICULATED_TASKS, BLOCK_NAMES
 
 # Canonical top-down TCP orientation: roll pi, yaw pi/2 puts the finger axis along world x,
 # so the hand's narrow side faces the drawer handle and the cabinet (CALVIN's neutral yaw ~1.5).
@@ -20,6 +20,14 @@ CANON_EULER = np.array([np.pi, 0.0, np.pi / 2])
 Z_SAFE = 0.60
 FINGER_TIP_BELOW_TCP = 0.005
 MAX_STEPS = 140
+CABINET_INSIDE_Y = 0.10  # behind the sliding door's plane (SLIDE_ORIGIN y 0.105)
+CABINET_EXIT_Y = -0.02
+FRONT_Y = -0.25  # in front of the desk edge: over the open drawer
+NEUTRAL_TCP_XY = (0.024, -0.232)  # the TCP of CALVIN's neutral joint pose (env.NEUTRAL_JOINTS)
+FRONT_TASKS = ("open_drawer", "close_drawer", "lift_red_block_drawer", "lift_blue_block_drawer",
+               "lift_pink_block_drawer", "place_in_drawer")  # they work over the drawer
+HAND_HALF = (0.10, 0.025)  # the hand's half length along the finger axis and half thickness
+HAND_BOTTOM_ABOVE_TCP = 0.05  # the hand body's underside above the TCP (fingers below it)
 
 
 class ScriptedExpert:
@@ -53,9 +61,23 @@ class ScriptedExpert:
         z_safe = Z_SAFE + float(rng.uniform(-0.02, 0.02))
         block = task not in ARTICULATED_TASKS
         self._max_steps = BP.MAX_STEPS.get(task, BP.DEFAULT_MAX_STEPS) if block else MAX_STEPS
-        if tcp[2] < z_safe - 0.03:
-            grip = self.env.gripper_action if block and BP.held_block(self.env) else -1.0
+        holding = block and BP.held_block(self.env) is not None
+        if tcp[1] > CABINET_INSIDE_Y and not holding:
+            # an empty hand left inside the cabinet (after place_in_slider) rises over the door
+            # and comes out before it goes anywhere; a straight line would hit the door
+            yaw = BP._current_yaw(self.env)
+            wps += [Waypoint(np.array([tcp[0], tcp[1], BP.Z_CABINET]), tol=0.02, yaw=yaw),
+                    Waypoint(np.array([tcp[0], CABINET_EXIT_Y, BP.Z_CABINET]), tol=0.02, yaw=yaw)]
+        elif tcp[2] < z_safe - 0.03:
+            grip = self.env.gripper_action if holding else -1.0
             wps.append(Waypoint(np.array([tcp[0], tcp[1], z_safe]), tol=0.02, gripper=grip))
+        if tcp[1] < FRONT_Y and self.env.all_tasks and task not in FRONT_TASKS:
+            # after a task over the open drawer the arm is folded; from there the IK can stall
+            # short of the cabinet (official chain 161) or turn the wrist too little to rotate a
+            # block (chains 419, 901). Passing over the neutral pose's TCP unfolds it (the IK's
+            # rest pose is the neutral pose). The 8-task table keeps its old paths.
+            grip = self.env.gripper_action if holding else -1.0
+            wps.append(Waypoint(np.array([*NEUTRAL_TCP_XY, max(z_safe, tcp[2])]), tol=0.03, gripper=grip))
         if block:
             wps += BP.plan(self.env, task, rng, z_safe)
         else:
@@ -123,12 +145,31 @@ class ScriptedExpert:
 
     def _plan_button(self, rng: np.random.Generator, z_safe: float) -> list[Waypoint]:
         """Press the button cap down to its stop with closed fingers, then lift."""
-        b = np.array(S.BUTTON_ORIGIN) + np.array([rng.uniform(-0.01, 0.01), rng.uniform(-0.01, 0.01), 0])
-        top = S.BUTTON_ORIGIN[2] + S.BUTTON_CAP_HEIGHT
+        b = self.env.button_origin + np.array([rng.uniform(-0.01, 0.01), rng.uniform(-0.01, 0.01), 0])
+        top = self.env.button_origin[2] + S.BUTTON_CAP_HEIGHT
         above = np.array([b[0], b[1], top + 0.07 + rng.uniform(0, 0.03)])
         press = np.array([b[0], b[1], top - S.JOINT_LIMITS["base__button"][1] + FINGER_TIP_BELOW_TCP - 0.006])
-        return [Waypoint(np.array([above[0], above[1], z_safe]), tol=0.02), Waypoint(above, tol=0.015),
-                Waypoint(press, tol=0.006, stall_ok=True, max_steps=15), Waypoint(above, tol=0.02)]
+        yaw = self._hand_yaw_clear_of_blocks(b, press[2] + HAND_BOTTOM_ABOVE_TCP)
+        return [Waypoint(np.array([above[0], above[1], z_safe]), tol=0.02, yaw=yaw),
+                Waypoint(above, tol=0.015, yaw=yaw),
+                Waypoint(press, tol=0.006, stall_ok=True, max_steps=15, yaw=yaw), Waypoint(above, tol=0.02, yaw=yaw)]
+
+    def _hand_yaw_clear_of_blocks(self, xy: np.ndarray, z_bottom: float) -> float | None:
+        """None (the canonical yaw, hand along x) unless a block rising above z_bottom, e.g. a
+        stack beside the button, is under the hand there; then yaw 0 (hand along y) if that
+        one is clear."""
+        def hits(half_x: float, half_y: float) -> bool:
+            for name in BLOCK_NAMES:
+                pos, _ = BP.block_pose(self.env, name)
+                reach = BP.H * np.sqrt(2) + 0.01  # a block's half diagonal, any yaw, plus margin
+                if pos[2] + BP.H > z_bottom and abs(pos[0] - xy[0]) < half_x + reach \
+                        and abs(pos[1] - xy[1]) < half_y + reach:
+                    return True
+            return False
+
+        if not hits(*HAND_HALF) or hits(*HAND_HALF[::-1]):
+            return None
+        return 0.0
 
     def _plan_turn_on_led(self, rng: np.random.Generator, z_safe: float) -> list[Waypoint]:
         """The LED toggles on a press."""
@@ -189,6 +230,7 @@ class ScriptedExpert:
         self._steps += 1
         self._n += 1
         euler = CANON_EULER
+        speed = self._speed
         if self.done:
             last = next((w for w in reversed(self._wps) if isinstance(w, Waypoint)), None)
             wp_pos, grip = env.target_pos, (last.gripper if last is not None else -1.0)
@@ -196,11 +238,11 @@ class ScriptedExpert:
                 euler = np.array([np.pi, 0.0, last.yaw])
         else:
             wp = self._wps[self._i]
-            wp_pos, grip = wp.pos, wp.gripper
+            wp_pos, grip, speed = wp.pos, wp.gripper, self._speed * wp.speed
             if wp.yaw is not None:
                 euler = np.array([np.pi, 0.0, wp.yaw])
         a = np.zeros(7)
-        a[:3] = np.clip((wp_pos - env.target_pos) / env.cfg.max_rel_pos, -self._speed, self._speed)
+        a[:3] = np.clip((wp_pos - env.target_pos) / env.cfg.max_rel_pos, -speed, speed)
         a[3:6] = np.clip(_wrap(euler - env.target_euler) / env.cfg.max_rel_orn, -1.0, 1.0)
         a[6] = grip
         return a

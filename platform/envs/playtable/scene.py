@@ -45,8 +45,26 @@ BUTTON_CAP_HEIGHT = 0.03
 SWITCH_ORIGIN = (0.10, -0.10, 0.44)  # axis +x
 SWITCH_KNOB = (0.02, 0.03, 0.05)
 LED_POS = (-0.38, 0.02, 0.44)
+# The 34-task table moves button and LED 5 cm further left: a block pushed left 10+ cm from
+# the left table spot (CALVIN's push threshold) otherwise ends against the housing or the LED,
+# and no later task can start from it cleanly (the oracle wants table-only contacts).
+OPEN_CABINET_BUTTON_SHIFT_X = -0.05
+
 BULB_POS = (0.0, 0.22, 0.65)
 OPEN_CABINET_BULB_POS = (0.0, 0.33, 0.63)  # on top of the back wall
+
+
+def button_origin(open_cabinet: bool) -> tuple[float, float, float]:
+    """The button joint's origin on the 8-task (False) or 34-task (True) table."""
+    x, y, z = BUTTON_ORIGIN
+    return (x + OPEN_CABINET_BUTTON_SHIFT_X if open_cabinet else x, y, z)
+
+
+def led_pos(open_cabinet: bool) -> tuple[float, float, float]:
+    """The LED's position on the 8-task (False) or 34-task (True) table."""
+    x, y, z = LED_POS
+    return (x + OPEN_CABINET_BUTTON_SHIFT_X if open_cabinet else x, y, z)
+
 
 # Free desk area for blocks, clear of the button, switch, drawer handle and slider path.
 BLOCK_REGION = ((-0.26, 0.02), (-0.16, -0.02))
@@ -127,9 +145,10 @@ METAL = (0.8, 0.8, 0.82, 1.0)
 def table_urdf_text(open_cabinet: bool = False) -> str:
     """URDF of the desk with drawer, sliding door, button, switch, LED, bulb and plank.
 
-    open_cabinet: no roof on the cabinet (bulb on its back wall), so that a top-down grasp
-    fits inside it; the 34-task table needs it, the articulated (8-task) table keeps the roof so
-    that its default dataset stays the same.
+    open_cabinet: the 34-task table's variant: no roof on the cabinet (bulb on its back wall),
+    so that a top-down grasp fits inside it, a wider drawer, and button and LED 5 cm further
+    left; the articulated (8-task) table keeps the old layout so that its default dataset
+    stays the same.
     """
     base = ""
     base += _box((1.0, 0.55, 0.04), (-0.05, 0.075, 0.41), WOOD)  # desk top, y in [-0.20, 0.35]
@@ -142,7 +161,7 @@ def table_urdf_text(open_cabinet: bool = False) -> str:
     base += _box((0.02, 0.22, 0.17), (0.16, 0.23, 0.515), DARK)
     if not open_cabinet:
         base += _box((0.64, 0.24, 0.02), (-0.15, 0.22, 0.61), DARK)
-    base += _box((0.08, 0.08, 0.02), _sub(BUTTON_ORIGIN, (0, 0, 0.01)), GREY)  # button housing
+    base += _box((0.08, 0.08, 0.02), _sub(button_origin(open_cabinet), (0, 0, 0.01)), GREY)  # button housing
     base += _box((0.16, 0.03, 0.01), (0.145, -0.10, 0.435), GREY)  # switch rail
 
     links = [f'<link name="base_link">{_inertial(0.0)}{base}</link>']
@@ -183,14 +202,14 @@ def table_urdf_text(open_cabinet: bool = False) -> str:
           JOINT_LIMITS["base__slide"], door, 1.0)
 
     button = _box((0.05, 0.05, BUTTON_CAP_HEIGHT), (0, 0, BUTTON_CAP_HEIGHT / 2), (0.9, 0.9, 0.9, 1.0))
-    child("button_link", "base__button", "prismatic", BUTTON_ORIGIN, (0, 0, -1),
+    child("button_link", "base__button", "prismatic", button_origin(open_cabinet), (0, 0, -1),
           JOINT_LIMITS["base__button"], button, 0.05)
 
     knob = _box(SWITCH_KNOB, (0, 0, SWITCH_KNOB[2] / 2), (0.15, 0.15, 0.15, 1.0))
     child("switch_link", "base__switch", "prismatic", SWITCH_ORIGIN, (1, 0, 0),
           JOINT_LIMITS["base__switch"], knob, 0.05)
 
-    child("led_link", "base__led", "fixed", LED_POS, (0, 0, 1), None,
+    child("led_link", "base__led", "fixed", led_pos(open_cabinet), (0, 0, 1), None,
           _box((0.04, 0.04, 0.02), (0, 0, 0), LIGHT_OFF, material="led"), 0.01)
     child("light_link", "base__light", "fixed", OPEN_CABINET_BULB_POS if open_cabinet else BULB_POS,
           (0, 0, 1), None,

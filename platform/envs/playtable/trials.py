@@ -76,3 +76,23 @@ def trial(env: PlayTableEnv, expert: ScriptedExpert, task: str, rng: np.random.G
             return {"ok": False, "steps": 0, "prefix_ok": False, "start": st}
     ok, steps = run_task(env, expert, task, rng)
     return {"ok": ok, "steps": steps, "prefix_ok": True, "start": st}
+
+
+def run_official_chain(env: PlayTableEnv, expert: ScriptedExpert, index: int, seed: int = 0,
+                       max_steps: int = 360) -> tuple[int, str | None, int]:
+    """The expert through CALVIN's official sequence `index` (calvin_sequences.py), stopping at
+    the first failure as the protocol does: (tasks done, failed task or None, env steps).
+    The chain's randomness comes from (seed, index) alone."""
+    from platform.eval.calvin_sequences import get_sequences
+
+    state, tasks = get_sequences(1000)[index]
+    rng = np.random.default_rng([seed, index])
+    env.reset(seed=int(rng.integers(2**31)), state={"symbolic": dict(state)}, render=False)
+    done, steps = 0, 0
+    for task in tasks:
+        ok, n = run_task(env, expert, task, rng, max_steps=max_steps)
+        steps += n
+        if not ok:
+            return done, task, steps
+        done += 1
+    return done, None, steps

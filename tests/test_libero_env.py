@@ -21,7 +21,7 @@ from platform.envs.libero import (  # noqa: E402
     from_libero_actions,
     to_libero_action,
 )
-from platform.envs.libero_expert import run_episode  # noqa: E402
+from platform.envs.libero_expert import SequenceExpert, run_episode  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -42,6 +42,29 @@ def test_scripted_solve_fires_check_success(suite: str, task_id: int) -> None:
         assert result["success"], f"{suite} task {task_id} not solved in {result['steps']} steps"
         assert env.check_success() and env.get_info()["success"]
         assert result["steps"] <= MAX_STEPS[suite] * 2
+    finally:
+        env.close()
+
+
+# scenes where the default grasp is blocked: the bowl in the open top drawer (a fully open
+# finger would land on the drawer's wall) and the flat cream cheese beside the tall tomato
+# sauce (the palm would hit it); init state 1 failed before the grasp was chosen by clearance
+BLOCKED_DEFAULT = [("libero_spatial", 4, 1), ("libero_object", 1, 1)]
+
+
+@pytest.mark.parametrize(("suite", "task_id", "init_index"), BLOCKED_DEFAULT)
+def test_expert_avoids_a_blocked_default_grasp(suite: str, task_id: int, init_index: int) -> None:
+    env = LiberoEnv(suite, task_id, LiberoEnvConfig(render=False))
+    try:
+        env.reset(state={"init_index": init_index})
+        expert = SequenceExpert(env).current
+        lo, hi = expert._object_box(expert.obj)
+        candidates = (expert._bowl_candidates if "bowl" in expert.obj else expert._box_candidates)(lo, hi)
+        default = candidates[0]
+        assert expert._gripper_clearance(default.point, default.yaw, default.width) < 0
+        assert expert.grasp_clearance >= expert.cfg.clearance  # a clear alternative was found
+        result = run_episode(env, init_index=init_index)
+        assert result["success"], f"{suite} task {task_id} init {init_index} not solved"
     finally:
         env.close()
 

@@ -8,12 +8,27 @@ plate"). Other goal kinds (open, turnon, ...) raise NotImplementedError.
 
 The script, per episode (poses read from `sim.data` every step):
   above the grasp point -> down -> close -> lift -> above the target -> down -> open -> up.
-Bowls are grasped at the rim (fingers straddle the wall, they close along world y); every
-other object at its collision-box centre (optionally, `align_yaw`, with the hand turned about
-z so the fingers close across a side that fits, away from neighbouring objects). The gripper
-keeps pointing down. A grasp that does not lift the object is retried
-from a fresh plan (ExpertConfig.max_retries). Actions are in LIBERO's convention (gripper +1 close), as stored in
-the official files.
+The gripper keeps pointing down; only its yaw about z and its opening vary. Bowls are grasped
+at the rim (fingers straddle the wall, radially), every other object at its collision-box
+centre with the fingers closing along world y. The grasp is chosen against the scene: the
+default (bowl wall at +y, unturned hand, fully open fingers) unless the gripper, lowered
+straight down, would hit something else; obstacle heights come from downward `mj_ray` casts
+through the footprint of the gripper's collision geoms (fingers, hand) on a 2.5 mm grid. Then
+the cheapest clear alternative: for bowls another point of the rim (every 15 degrees, the hand
+turned to keep the fingers radial) and, where even that leaves no room, part-open fingers
+(the bowl in the open drawer of libero_spatial task 4, whose walls stand above the bowl's
+rim); for boxes the hand shifted along the side the fingers do not close on (the cream cheese
+of libero_object task 1, whose tall neighbours the palm would hit). A grasp that does not
+lift the object is retried from a fresh plan (ExpertConfig.max_retries). A waypoint the hand
+has stopped short of (the OSC's steady error near the workspace edge) counts as reached.
+Actions are in LIBERO's convention (gripper +1 close), as stored in the official files; the
+gripper command is 0 (hold) while part-open fingers are held at their opening.
+
+Measured 2026-12-14 (--no-render, init states 0..N-1): every LIBERO-Object and LIBERO-Spatial
+task 10/10 (N = 10); libero_spatial tasks 4 and 9 and libero_object task 1 (the three that
+failed before) 50/50 (N = 50); libero_10 task 0 and libero_90 tasks 9 and 50 5/5 (N = 5).
+Episodes are deterministic only given the process's history: the pre-init random placement
+of a reset changes the solver's warm start, so a rerun in another order can differ.
 
 CLI: `python -m platform.envs.libero_expert --suite libero_object --out data/libero/scripted
       [--tasks 0 1] [--episodes 50] [--no-render] [--image-size 128] [--fast-render]`; prints the
@@ -36,6 +51,23 @@ from platform.envs.libero import LiberoEnv, LiberoEnvConfig, quat_to_axis_angle,
 POS_SCALE = 0.05  # OSC_POSE output_max for position: action 1.0 = 5 cm per step (robosuite)
 ROT_SCALE = 0.5  # OSC_POSE output_max for rotation: action 1.0 = 0.5 rad per step
 OPEN, CLOSE = -1.0, 1.0  # LIBERO / robosuite gripper convention
+# the open Panda gripper's collision geoms as boxes in the eef frame at yaw 0, measured in sim
+# (mesh AABBs): (a_lo, a_hi) along the finger axis (world y), (b_lo, b_hi) across (world x),
+# z_lo the lowest point above the eef (m); the two fingers, then the hand
+GRIPPER_PARTS = ((0.039, 0.065, -0.011, 0.013, -0.01), (-0.065, -0.039, -0.011, 0.013, -0.01),
+                 (-0.1, 0.104, -0.026, 0.037, 0.03))
+FULL_OPEN = 0.04  # finger joint position (m) of the fully open gripper
+
+
+@dataclass
+class Grasp:
+    """A grasp candidate: eef point (3,), yaw about z from the reset orientation (rad), finger
+    opening (finger joint position, m) on the way down, and a cost (lower is preferred)."""
+
+    point: np.ndarray
+    yaw: float
+    width: float
+    cost: float
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
@@ -69,12 +101,24 @@ class ExpertConfig:
     tol: float = 0.008  # m: a waypoint is reached when the error is below this
     grip_steps: int = 12  # steps holding the gripper command before moving on
     max_steps: int = 400
+    stall_steps: int = 10  # a waypoint also counts as reached when the error is below
+    stall_tol: float = 0.025  # stall_tol (m) and the hand moved < 1.5 mm in stall_steps steps
     rim_inset: float = 0.004  # m: bowl grasp point inside the outer rim radius
     max_retries: int = 2  # new grasp attempts when the object did not come up with the hand
-    # turn the hand about z to fit the fingers across a side of the object, away from its
-    # neighbours; off by default: it did not raise the measured success (cream cheese stays
-    # 1/3) and failed libero_10 task 0, which the unturned hand solves
+    # grasp choice: the default grasp (unturned hand; bowl wall at +y) unless the open gripper,
+    # lowered straight down, would come within `clearance` (m, vertically) of another object,
+    # sampled `clearance_xy` (m) beyond the gripper's footprint; then the cheapest clear one
+    clearance: float = 0.006
+    clearance_xy: float = 0.004
+    # also try the hand turned onto a side of the object that fits between the fingers (only
+    # when the default grasp is blocked); off by default: no measured task needs it (the
+    # shifted unturned hand solves the cream cheese) and it is not measured since the grasp
+    # is chosen by clearance (before that it failed libero_10 task 0)
     align_yaw: bool = False
+    # finger joint position (m) of the part-open gripper tried for bowls whose surroundings
+    # leave no room for fully open fingers (the bowl in the drawer of libero_spatial task 4);
+    # the gripper command is then 0 (hold) once the fingers are there
+    narrow_open: float = 0.026
 
 
 class PickPlaceExpert:
@@ -91,32 +135,188 @@ class PickPlaceExpert:
         """Plan from the current scene (call after env.reset)."""
         self.quat0 = self.env.raw_obs["robot0_eef_quat"].copy()
         self.retries = 0
+        self._samples: dict[float, np.ndarray] = {}
         self._plan()
 
     def _plan(self) -> None:
         """Grasp point, gripper yaw and offsets from the object's current pose; phase 0."""
         sim = self.env.sim
         box_lo, box_hi = self._object_box(self.obj)
-        yaw = self._grasp_yaw(self.obj) if self.cfg.align_yaw and "bowl" not in self.obj else 0.0
+        self._obj_body = sim.model.body_name2id(self.env.inner.objects_dict[self.obj].root_body)
+        self._heights: dict[tuple[int, int], float] = {}  # obstacle heightmap cache, this plan
+        self._ignored = self._ignored_geoms()
+        if "bowl" in self.obj:
+            candidates = self._bowl_candidates(box_lo, box_hi)
+        else:
+            candidates = self._box_candidates(box_lo, box_hi)
+        choice = self._choose(candidates)
+        grasp, yaw, self.open_width = choice.point, choice.yaw, choice.width
         cz, sz = np.cos(yaw), np.sin(yaw)
         self.rot_target = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]]) @ _quat_to_mat(self.quat0)
-        centre = (box_lo + box_hi) / 2
+        self.grasp_yaw = yaw
         self.obj_height = float(box_hi[2] - box_lo[2])
-        if "bowl" in self.obj:
-            # fingers close along world y: put them across the wall at +y
-            radius = (box_hi[1] - box_lo[1]) / 2
-            grasp = np.array([centre[0], centre[1] + radius - self.cfg.rim_inset, box_hi[2] - 0.015])
-        else:
-            grasp = np.array([centre[0], centre[1], max(centre[2], box_lo[2] + 0.02)])
         self.grasp_below_top = float(box_hi[2] - grasp[2])
         self.grasp_above_bottom = float(grasp[2] - box_lo[2])
         # grasp point relative to the object's root body, so it follows the object if pushed
-        self._obj_body = sim.model.body_name2id(self.env.inner.objects_dict[self.obj].root_body)
         self.grasp_offset = grasp - sim.data.body_xpos[self._obj_body]
         self.bottom_below_body = float(sim.data.body_xpos[self._obj_body][2] - box_lo[2])
         self.start_z = float(sim.data.body_xpos[self._obj_body][2])
         self.phase = 0
         self.phase_steps = 0
+        self._trail: list[np.ndarray] = []  # eef positions in this phase
+
+    # ---- grasp choice -----------------------------------------------------------------------
+    def _bowl_candidates(self, lo: np.ndarray, hi: np.ndarray) -> list[Grasp]:
+        """Rim grasps around the bowl, fingers radial across the wall; the first (wall at +y,
+        fingers along world y, gripper fully open) is the default."""
+        centre = (lo + hi) / 2
+        radius = (hi[1] - lo[1]) / 2
+        out = []
+        for k in range(24):  # every 15 degrees, starting at +y
+            phi = np.pi / 2 + k * np.pi / 12
+            turn = abs(np.angle(np.exp(1j * (phi - np.pi / 2))))
+            yaw = float(phi % np.pi - np.pi / 2)  # finger axis (-sin, cos) = +-(cos, sin)(phi)
+            # the default, then part-open fingers all around: with fully open ones a bowl
+            # grasped on a turned hand (libero_spatial task 4) could stay hooked on the inner
+            # finger after the release (1 of 30 perturbed runs)
+            options = [(self.cfg.rim_inset, FULL_OPEN, 0.0)] if k == 0 else []
+            options.append((self.cfg.rim_inset + 0.006, self.cfg.narrow_open, 0.05))
+            for inset, width, extra in options:
+                r = radius - inset
+                point = np.array([centre[0] + r * np.cos(phi), centre[1] + r * np.sin(phi),
+                                  hi[2] - 0.015])
+                out.append(Grasp(point, yaw, width, abs(yaw) + 0.2 * turn + extra))
+        return out
+
+    def _box_candidates(self, lo: np.ndarray, hi: np.ndarray) -> list[Grasp]:
+        """Grasps at the collision-box centre with the unturned hand (the default), shifted along
+        the side the fingers do not close on and, with `align_yaw`, turned onto a side that
+        fits between the fingers."""
+        centre = (lo + hi) / 2
+        base = np.array([centre[0], centre[1], max(centre[2], lo[2] + 0.02)])
+        yaws = [0.0]
+        if self.cfg.align_yaw:
+            yaws += [y for y in self._fitting_yaws(self.obj) if abs(y) > 1e-3]
+        out = []
+        for yaw in yaws:
+            across = np.array([np.cos(yaw), np.sin(yaw), 0.0])  # the hand's non-finger axis
+            half = self._extent(self.obj, across[:2]) / 2
+            for s in (0.0, -0.01, 0.01, -0.02, 0.02, -0.03, 0.03, -0.04, 0.04):
+                if s == 0.0 or abs(s) <= half - 0.008:  # the fingers stay on the object
+                    out.append(Grasp(base + s * across, yaw, FULL_OPEN, abs(s) + 0.5 * abs(yaw)))
+        return out
+
+    def _choose(self, candidates: list[Grasp]) -> Grasp:
+        """The default (first) candidate if the open gripper comes down clear of other objects,
+        else the cheapest clear one, else the one with the most clearance."""
+        best, best_gap = candidates[0], -np.inf
+        for g in [candidates[0]] + sorted(candidates[1:], key=lambda g: g.cost):
+            gap = self._gripper_clearance(g.point, g.yaw, g.width)
+            if gap >= self.cfg.clearance:
+                best, best_gap = g, gap
+                break
+            if gap > best_gap:
+                best, best_gap = g, gap
+        self.grasp_clearance = float(best_gap)
+        return best
+
+    def _gripper_clearance(self, point: np.ndarray, yaw: float, width: float = FULL_OPEN) -> float:
+        """Smallest vertical gap (m) between the gripper (fingers opened to `width`, hand)
+        lowered straight down to eef = `point` with yaw `yaw` and any collision surface below
+        it other than the robot's and the object's."""
+        if width not in self._samples:  # footprint grid (a, b, z_lo) of every part
+            m, step, rows = self.cfg.clearance_xy, 0.0025, []
+            for i, (a_lo, a_hi, b_lo, b_hi, z_lo) in enumerate(GRIPPER_PARTS):
+                if i < 2:  # a finger: its inner face at +-(width - 0.001)
+                    shift = np.sign(a_lo) * (width - FULL_OPEN)
+                    a_lo, a_hi = a_lo + shift, a_hi + shift
+                a = np.linspace(a_lo - m, a_hi + m, int((a_hi - a_lo + 2 * m) / step) + 2)
+                b = np.linspace(b_lo - m, b_hi + m, int((b_hi - b_lo + 2 * m) / step) + 2)
+                aa, bb = np.meshgrid(a, b)
+                rows.append(np.stack([aa.ravel(), bb.ravel(), np.full(aa.size, z_lo)], axis=1))
+            self._samples[width] = np.concatenate(rows)
+        a, b, z_lo = self._samples[width].T
+        c, s = np.cos(yaw), np.sin(yaw)
+        # finger axis (-sin, cos): world y at yaw 0; the other hand axis (cos, sin)
+        xy = point[:2] + np.stack([-s * a + c * b, c * a + s * b], axis=1)
+        return float(np.min(point[2] + z_lo - self._surface_heights(xy)))
+
+    def _surface_heights(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) top of the highest collision surface at each of `xy` (N, 2), ignoring the robot
+        and the object to grasp: downward rays on a 2.5 mm grid, cached for this plan."""
+        import mujoco
+
+        keys = np.round(xy / 0.0025).astype(np.int64)
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        ignore = self._ignored
+        geom = np.array([-1], dtype=np.int32)  # mj_ray writes the hit geom here
+        out = np.empty(len(keys))
+        for i, (kx, ky) in enumerate(keys.tolist()):
+            h = self._heights.get((kx, ky))
+            if h is None:
+                z, h = 3.0, -np.inf
+                for _ in range(60):  # re-cast below every ignored hit
+                    dist = mujoco.mj_ray(m, d, np.array([kx * 0.0025, ky * 0.0025, z]),
+                                         np.array([0.0, 0.0, -1.0]), None, 1, -1, geom)
+                    if geom[0] < 0:
+                        break
+                    z -= dist
+                    if not ignore[geom[0]]:
+                        h = z
+                        break
+                    z -= 1e-4
+                self._heights[(kx, ky)] = h
+            out[i] = h
+        return out
+
+    def _ignored_geoms(self) -> np.ndarray:
+        """(ngeom,) bool: visual geoms and the collision geoms of the robot and of the object
+        to grasp, which the obstacle rays pass through."""
+        m = self.env.sim.model._model
+        robot = [b for b in range(m.nbody)
+                 if (self.env.sim.model.body_id2name(b) or "").startswith(("robot0", "gripper0"))]
+        root, _ = self._collision_geoms(self.obj)
+        sub = {root}
+        for b in range(m.nbody):
+            if m.body_parentid[b] in sub:
+                sub.add(b)
+        bodies = np.zeros(m.nbody, dtype=bool)
+        bodies[list(sub) + robot] = True
+        visual = (m.geom_contype == 0) & (m.geom_conaffinity == 0)
+        return visual | bodies[m.geom_bodyid]
+
+    def _fitting_yaws(self, name: str) -> list[float]:
+        """Yaws (|yaw| <= pi/2) that put the finger axis (world y at the reset pose) along an
+        object axis whose extent fits between the open fingers; [] for objects on their side."""
+        d = self.env.sim.data._data
+        root, _ = self._collision_geoms(name)
+        axes = d.xmat[root].reshape(3, 3)
+        out = []
+        for k in (0, 1):
+            u = axes[:2, k].copy()
+            if np.linalg.norm(u) < 1e-6:
+                return []
+            u /= np.linalg.norm(u)
+            if self._extent(name, u) < 0.07:
+                yaw = np.arctan2(u[1], u[0]) - np.pi / 2
+                out.append(float((yaw + np.pi / 2) % np.pi - np.pi / 2))
+        return out
+
+    def _extent(self, name: str, u: np.ndarray) -> float:
+        """Width (m) of an object's collision geoms along the horizontal unit vector `u`."""
+        sim = self.env.sim
+        m, d = sim.model._model, sim.data._data
+        _, geoms = self._collision_geoms(name)
+        u3 = np.array([u[0], u[1], 0.0]) / np.linalg.norm(u)
+        proj = []
+        for g in geoms:
+            c = float(u3 @ d.geom_xpos[g])
+            if m.geom_type[g] == 6:
+                h = float(np.abs(u3 @ d.geom_xmat[g].reshape(3, 3)) @ m.geom_size[g])
+            else:
+                h = float(m.geom_rbound[g])
+            proj += [c - h, c + h]
+        return (max(proj) - min(proj)) if proj else 0.0
 
     # ---- privileged geometry ----------------------------------------------------------------
     def _object_box(self, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -144,58 +344,6 @@ class PickPlaceExpert:
         geoms = [g for g in range(m.ngeom)
                  if m.geom_bodyid[g] in bodies and (m.geom_contype[g] or m.geom_conaffinity[g])]
         return root, geoms
-
-    def _grasp_yaw(self, name: str) -> float:
-        """Yaw (rad, |yaw| <= pi/2) that turns the finger axis (world y at the reset pose)
-        onto the object's shorter horizontal side; 0 for round objects."""
-        sim = self.env.sim
-        m, d = sim.model._model, sim.data._data
-        root, geoms = self._collision_geoms(name)
-        axes = d.xmat[root].reshape(3, 3)
-        extents = []
-        for k in (0, 1):
-            u = axes[:, k].copy()
-            u[2] = 0.0
-            if np.linalg.norm(u) < 1e-6:
-                return 0.0  # lying on its side: keep the default grasp
-            u /= np.linalg.norm(u)
-            proj = []
-            for g in geoms:
-                c = float(u @ d.geom_xpos[g])
-                if m.geom_type[g] == 6:
-                    h = float(np.abs(u @ d.geom_xmat[g].reshape(3, 3)) @ m.geom_size[g])
-                else:
-                    h = float(m.geom_rbound[g])
-                proj += [c - h, c + h]
-            extents.append((max(proj) - min(proj)) if proj else 0.0)
-        if min(extents) <= 0:
-            return 0.0
-        candidates = []
-        for k in (0, 1):  # finger axis along the object's local x or y, if it fits the hand
-            if extents[k] < 0.075 or k == int(np.argmin(extents)):
-                a = axes[:, k]
-                yaw = np.arctan2(a[1], a[0]) - np.pi / 2
-                candidates.append(float((yaw + np.pi / 2) % np.pi - np.pi / 2))
-        # prefer the yaw whose fingers land farthest from the neighbouring objects
-        return max(candidates, key=lambda y: (round(self._finger_clearance(name, y), 3), -abs(y)))
-
-    def _finger_clearance(self, name: str, yaw: float) -> float:
-        """Smallest xy distance from the two open fingertips (grasp yaw `yaw`) to another
-        object's AABB; large when nothing is near."""
-        sim = self.env.sim
-        root, _ = self._collision_geoms(name)
-        centre = sim.data.xpos[root][:2]
-        finger = np.array([-np.sin(yaw), np.cos(yaw)])  # world y rotated by yaw
-        tips = [centre + 0.05 * finger, centre - 0.05 * finger]
-        best = 1.0
-        for other in self.env.inner.objects_dict:
-            if other == name:
-                continue
-            lo, hi = self._object_box(other)
-            for t in tips:
-                gap = np.maximum(np.maximum(lo[:2] - t, t - hi[:2]), 0.0)
-                best = min(best, float(np.linalg.norm(gap)))
-        return best
 
     def _target_point(self) -> np.ndarray:
         """Where the held object's bottom-centre goes: the region site or the target's top."""
@@ -240,9 +388,10 @@ class PickPlaceExpert:
         if self.phase >= 3:  # once closed, waypoints start from where the object was grasped
             grasp = self._held_grasp
         carry_z = max(grasp[2] + c.lift, drop[2] + c.hover)
+        approach = self._approach_grip()
         waypoints = [
-            (grasp + [0, 0, c.hover], OPEN, False),
-            (grasp, OPEN, False),
+            (grasp + [0, 0, c.hover], approach, False),
+            (grasp, approach, False),
             (grasp, CLOSE, True),  # wait grip_steps
             (np.array([grasp[0], grasp[1], carry_z]), CLOSE, False),
             (np.array([drop[0], drop[1], carry_z]), CLOSE, False),
@@ -255,7 +404,15 @@ class PickPlaceExpert:
         target, grip, wait = waypoints[self.phase]
         action, err = self._move(target, grip)
         self.phase_steps += 1
-        done = self.phase_steps >= c.grip_steps if wait else err < c.tol or self.phase_steps > 120
+        self._trail.append(self.env.raw_obs["robot0_eef_pos"].copy())
+        # the OSC leaves a steady error of up to ~1 cm near the edge of the arm's workspace
+        # (high above the cabinet of libero_spatial task 9): a waypoint the hand has stopped
+        # short of counts as reached instead of waiting out the 120-step timeout
+        w = c.stall_steps
+        stalled = (len(self._trail) > w and err < c.stall_tol
+                   and np.linalg.norm(self._trail[-1] - self._trail[-1 - w]) < 0.0015)
+        done = (self.phase_steps >= c.grip_steps if wait
+                else err < c.tol or stalled or self.phase_steps > 120)
         if done:
             if self.phase == 2:
                 self._held_grasp = grasp.copy()
@@ -266,7 +423,17 @@ class PickPlaceExpert:
                     return action
             self.phase += 1
             self.phase_steps = 0
+            self._trail = []
         return action
+
+    def _approach_grip(self) -> float:
+        """Gripper command on the way down: open, or hold the fingers near `open_width`."""
+        if self.open_width >= FULL_OPEN:
+            return OPEN
+        q = float(self.env.raw_obs["robot0_gripper_qpos"][0])
+        if q < self.open_width - 0.002:
+            return OPEN
+        return CLOSE if q > self.open_width + 0.004 else 0.0
 
     @property
     def finished(self) -> bool:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from models.mdt.config import DiffusionConfig, EncoderConfig, _check, _nested, check_io_sizes
+from models.mdt.config import DiffusionConfig, EncoderConfig, _check, check_io_sizes, nest_sections
 
 
 @dataclass
@@ -55,9 +55,7 @@ class DistillDConfig:
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
     def __post_init__(self) -> None:
-        _nested(self, "encoder", EncoderConfig)
-        _nested(self, "unet", UNetConfig)
-        _nested(self, "diffusion", DiffusionConfig)
+        nest_sections(self)
         check_io_sizes(self, ("obs_feature_dim",))
         factor = 2 ** (len(self.unet.down_dims) - 1)  # the U-Net halves T at every level but the last
         _check(self.action_chunk % factor == 0, "action_chunk", self.action_chunk,

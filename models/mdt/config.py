@@ -6,7 +6,7 @@ also be given as dicts (converted in __post_init__).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from typing import Any, ClassVar
 
 from models.diffusion.sampling import SAMPLERS, SCHEDULES
@@ -28,6 +28,16 @@ def _nested(obj: Any, name: str, cls: type) -> None:
         setattr(obj, name, cls(**value))
     elif not isinstance(value, cls):
         raise ValueError(f"{name}={value!r}: expected {cls.__name__} or dict")
+
+
+def nest_sections(obj: Any) -> None:
+    """_nested for every section of a config dataclass: each field whose default is a
+    dataclass (its type is read off the default, so no section is listed twice)."""
+    for f in fields(obj):
+        if f.default_factory is not MISSING:
+            cls = type(f.default_factory())
+            if is_dataclass(cls):
+                _nested(obj, f.name, cls)
 
 
 def check_io_sizes(cfg: Any, extra_positive: tuple[str, ...] = ()) -> None:
@@ -257,11 +267,7 @@ class MDTConfig:
     cla: CLAConfig = field(default_factory=CLAConfig)
 
     def __post_init__(self) -> None:
-        _nested(self, "encoder", EncoderConfig)
-        _nested(self, "transformer", TransformerConfig)
-        _nested(self, "diffusion", DiffusionConfig)
-        _nested(self, "mgf", MGFConfig)
-        _nested(self, "cla", CLAConfig)
+        nest_sections(self)
         check_io_sizes(self)
         _check(not self.action_free or self.mgf.enabled or self.cla.enabled, "action_free",
                self.action_free, "needs mgf.enabled or cla.enabled (no loss is left otherwise)")

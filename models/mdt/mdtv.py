@@ -32,7 +32,6 @@ from models.mdt.config import (
     MDTConfig,
     TransformerConfig,
     _check,
-    _nested,
 )
 from models.mdt.config import smoke_config as mdt_smoke_config
 from models.mdt.policy import MDTPolicy
@@ -143,10 +142,7 @@ class MDTVConfig(MDTConfig):
     cla_pooling: str = "map"
 
     def __post_init__(self) -> None:
-        _nested(self, "token_encoder", TokenEncoderConfig)
-        _nested(self, "perceiver", PerceiverConfig)
-        _nested(self, "map", MAPConfig)
-        super().__post_init__()
+        super().__post_init__()  # nests every section, these three included
         _check(self.cla_pooling in ("map", "token"), "cla_pooling", self.cla_pooling, "must be 'map' or 'token'")
         _check(self.transformer.dim % self.map.n_heads == 0, "map.n_heads", self.map.n_heads,
                f"must divide transformer.dim={self.transformer.dim}")

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from models.mdt.config import EncoderConfig, MGFConfig, _check, _nested, check_io_sizes
+from models.mdt.config import EncoderConfig, MGFConfig, _check, check_io_sizes, nest_sections
 
 
 @dataclass
@@ -94,10 +94,7 @@ class MTACTConfig:
     mgf: MGFConfig = field(default_factory=_mgf_off)
 
     def __post_init__(self) -> None:
-        _nested(self, "encoder", EncoderConfig)
-        _nested(self, "transformer", ACTTransformerConfig)
-        _nested(self, "cvae", CVAEConfig)
-        _nested(self, "mgf", MGFConfig)
+        nest_sections(self)
         check_io_sizes(self)
 
 

@@ -29,6 +29,7 @@ PUSH_BY = 0.135  # past CALVIN's 0.1 m threshold
 DEFAULT_MAX_STEPS = 200
 SLOW_LAST2, SLOW_LAST3 = 0.04, 0.06  # push_into_drawer: slow ends land the block near the desk
 SWITCH_RAIL_X = (0.065, 0.225)  # scene.py's switch rail, which the knob slides along
+BLOCK_REACH = H * np.sqrt(2) + 0.01  # a block's half diagonal (any yaw) plus a margin
 HANDLE_CLEAR_X = 0.10 + 0.0075 + 0.015  # hand half length, handle bar half width, margin
 MAX_STEPS = {"push_into_drawer": 320, "unstack_block": 240, "stack_block": 260, "place_in_slider": 240,
              "place_in_drawer": 240}
@@ -55,6 +56,12 @@ def block_pose(env, block: str) -> tuple[np.ndarray, float]:
     """World position and yaw of a block (privileged state)."""
     pos, orn = p.getBasePositionAndOrientation(env.blocks[block.removesuffix("_block")], physicsClientId=env.cid)
     return np.array(pos), float(p.getEulerFromQuaternion(orn)[2])
+
+
+def slide_handle(env) -> np.ndarray:
+    """World position of the sliding door's handle bar centre (privileged state)."""
+    pos, _ = env.link_pose("slide_link")
+    return pos + np.array(S.SLIDE_HANDLE_OFFSET)
 
 
 def held_block(env) -> str | None:
@@ -218,10 +225,10 @@ def _lane_entry_x(env, x: float) -> float | None:
     """None if a block at x can be pushed straight toward the robot into push_into_drawer's
     lane; else the nearest x (desk-wide) where it can: clear of the button housing and the
     switch rail (plus a block's half diagonal) and of the door handle (plus the hand)."""
-    reach = H * np.sqrt(2) + 0.01
+    reach = BLOCK_REACH
     bx = env.button_origin[0]
     blocked = [(bx - 0.04 - reach, bx + 0.04 + reach), (SWITCH_RAIL_X[0] - reach, SWITCH_RAIL_X[1] + reach)]
-    hx = env.link_pose("slide_link")[0][0] + S.SLIDE_HANDLE_OFFSET[0]
+    hx = slide_handle(env)[0]
     handle = (hx - HANDLE_CLEAR_X, hx + HANDLE_CLEAR_X)
 
     def inside(v: float, spans: list[tuple[float, float]]) -> bool:

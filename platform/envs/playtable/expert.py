@@ -62,6 +62,7 @@ class ScriptedExpert:
         block = task not in ARTICULATED_TASKS
         self._max_steps = BP.MAX_STEPS.get(task, BP.DEFAULT_MAX_STEPS) if block else MAX_STEPS
         holding = block and BP.held_block(self.env) is not None
+        grip = self.env.gripper_action if holding else -1.0
         if tcp[1] > CABINET_INSIDE_Y and not holding:
             # an empty hand left inside the cabinet (after place_in_slider) rises over the door
             # and comes out before it goes anywhere; a straight line would hit the door
@@ -69,14 +70,12 @@ class ScriptedExpert:
             wps += [Waypoint(np.array([tcp[0], tcp[1], BP.Z_CABINET]), tol=0.02, yaw=yaw),
                     Waypoint(np.array([tcp[0], CABINET_EXIT_Y, BP.Z_CABINET]), tol=0.02, yaw=yaw)]
         elif tcp[2] < z_safe - 0.03:
-            grip = self.env.gripper_action if holding else -1.0
             wps.append(Waypoint(np.array([tcp[0], tcp[1], z_safe]), tol=0.02, gripper=grip))
         if tcp[1] < FRONT_Y and self.env.all_tasks and task not in FRONT_TASKS:
             # after a task over the open drawer the arm is folded; from there the IK can stall
             # short of the cabinet (official chain 161) or turn the wrist too little to rotate a
             # block (chains 419, 901). Passing over the neutral pose's TCP unfolds it (the IK's
             # rest pose is the neutral pose). The 8-task table keeps its old paths.
-            grip = self.env.gripper_action if holding else -1.0
             wps.append(Waypoint(np.array([*NEUTRAL_TCP_XY, max(z_safe, tcp[2])]), tol=0.03, gripper=grip))
         if block:
             wps += BP.plan(self.env, task, rng, z_safe)
@@ -96,10 +95,6 @@ class ScriptedExpert:
         pos, _ = self.env.link_pose("drawer_link")
         return pos + np.array(S.DRAWER_HANDLE_OFFSET)
 
-    def _slide_handle(self) -> np.ndarray:
-        """World position of the sliding door's handle bar centre."""
-        pos, _ = self.env.link_pose("slide_link")
-        return pos + np.array(S.SLIDE_HANDLE_OFFSET)
 
     def _plan_open_drawer(self, rng: np.random.Generator, z_safe: float) -> list[Waypoint]:
         """Hook the closed fingers between handle and front panel, pull to the limit, lift out."""
@@ -124,7 +119,7 @@ class ScriptedExpert:
 
     def _plan_slider(self, rng: np.random.Generator, z_safe: float, left: bool) -> list[Waypoint]:
         """Drop beside the door handle and push it sideways to the end stop."""
-        h = self._slide_handle()
+        h = BP.slide_handle(self.env)
         q = self.env._joint("base__slide")
         side = 1.0 if left else -1.0  # push from the right side to move left (-x)
         s = np.array([h[0] + side * 0.04, h[1] + rng.uniform(-0.004, 0.004), h[2] + 0.024 + rng.uniform(-0.005, 0.005)])  # hand clears the bar top
@@ -161,9 +156,8 @@ class ScriptedExpert:
         def hits(half_x: float, half_y: float) -> bool:
             for name in BLOCK_NAMES:
                 pos, _ = BP.block_pose(self.env, name)
-                reach = BP.H * np.sqrt(2) + 0.01  # a block's half diagonal, any yaw, plus margin
-                if pos[2] + BP.H > z_bottom and abs(pos[0] - xy[0]) < half_x + reach \
-                        and abs(pos[1] - xy[1]) < half_y + reach:
+                if pos[2] + BP.H > z_bottom and abs(pos[0] - xy[0]) < half_x + BP.BLOCK_REACH \
+                        and abs(pos[1] - xy[1]) < half_y + BP.BLOCK_REACH:
                     return True
             return False
 

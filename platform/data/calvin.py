@@ -35,6 +35,7 @@ import yaml
 from . import keys as K
 from .cache import CalvinFormatError, FrameCache, load_frame, make_fingerprint, open_or_build_cache
 from .goal_sampling import GOAL_OFFSET_MODES, goal_frames, goal_offsets
+from .windows import WindowIndex
 
 __all__ = ["CalvinDataConfig", "CalvinDataset", "CalvinFormatError", "parse_statistics"]
 
@@ -86,7 +87,7 @@ class CalvinDataConfig:
                 raise ValueError(f"CalvinDataConfig.{field} {why}, got {getattr(self, field)!r}")
 
 
-class CalvinDataset:
+class CalvinDataset(WindowIndex):
     """Windows of one CALVIN-format split, as Sample dicts (keys.py).
 
     `sample(t, rng)` returns one window; `sample_batch(ts, rng)` returns stacked arrays, gathered
@@ -113,7 +114,7 @@ class CalvinDataset:
                 raise FileNotFoundError(f"CALVIN frame file not found: {self.frame_path(int(fid))}")
         T = cfg.action_chunk
         n_win = np.maximum(0, self._ends - self._starts + 2 - T)  # starts s .. e - T + 1
-        self._win_cum = np.concatenate([[0], np.cumsum(n_win)]).astype(np.int64)
+        self._index_windows(self._starts, n_win)
         self._load_lang()
         # the official splits keep scene_info.npy in training/ only, covering the union of the
         # training and validation frame ids (calvin.md 1.1), so validation/ reads its sibling's
@@ -142,30 +143,9 @@ class CalvinDataset:
                 workers=cfg.cache_workers,
             )
 
-    # ---- index ---------------------------------------------------------------------------
-    @property
-    def len_vis(self) -> int:
-        """Number of valid window starts over all segments."""
-        return int(self._win_cum[-1])
-
-    @property
-    def len_lang(self) -> int:
-        """Number of usable language annotations."""
-        return len(self.lang_text)
-
-    def __len__(self) -> int:
-        return self.len_vis
-
+    # ---- index (len_vis, vis_start, len_lang: WindowIndex) ---------------------------------
     def frame_path(self, frame_id: int) -> Path:
         return self.split_dir / f"{self._prefix}{frame_id:0{self._digits}d}.npz"
-
-    def vis_start(self, index: np.ndarray | int) -> np.ndarray:
-        """Frame id of the index-th valid window start (0 <= index < len_vis), vectorised."""
-        index = np.asarray(index, dtype=np.int64)
-        if np.any((index < 0) | (index >= self.len_vis)):
-            raise IndexError(f"vis index out of range [0, {self.len_vis})")
-        seg = np.searchsorted(self._win_cum, index, side="right") - 1
-        return self._starts[seg] + (index - self._win_cum[seg])
 
     def segment_end(self, frame_ids: np.ndarray | int) -> np.ndarray:
         """Inclusive end of the segment containing each frame id; KeyError outside segments."""

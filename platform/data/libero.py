@@ -40,6 +40,7 @@ import numpy as np
 
 from . import keys as K
 from .goal_sampling import GOAL_OFFSET_MODES, goal_frames, goal_offsets
+from .windows import WindowIndex
 
 __all__ = ["LiberoDataConfig", "LiberoDataset", "LiberoFormatError", "language_from_bddl",
            "sparse_label_split"]
@@ -210,7 +211,7 @@ def _open_cache(cache: Path) -> dict[str, np.ndarray]:
             for k in ("rgb_static", "rgb_gripper", "robot_obs", "actions")}
 
 
-class LiberoDataset:
+class LiberoDataset(WindowIndex):
     """Windows of LIBERO demonstrations as Sample dicts (keys.py), duck-compatible with
     CalvinDataset for PlayBatchSampler (`len_vis`, `vis_start`, `len_lang`, `lang_start`,
     `lang_last_start`, `sample_batch`, `statistics`)."""
@@ -248,7 +249,7 @@ class LiberoDataset:
             demos[0].file.close()
         T = cfg.action_chunk
         n_win = np.maximum(0, self.demo_len - T + 1)
-        self._win_cum = np.concatenate([[0], np.cumsum(n_win)]).astype(np.int64)
+        self._index_windows(self.demo_start, n_win)
         lab = np.flatnonzero(self.demo_labelled & (n_win > 0))
         self.lang_demo = lab
         self.lang_text = [self.task_lang[self.demo_task[i]] for i in lab]
@@ -333,32 +334,11 @@ class LiberoDataset:
         return {"robot_obs": {"mean": robot.mean(0).tolist(), "std": robot.std(0).tolist()},
                 "act_min_bound": act.min(0).tolist(), "act_max_bound": act.max(0).tolist()}
 
-    # ---- index -------------------------------------------------------------------------------
-    @property
-    def len_vis(self) -> int:
-        """Number of valid window starts over all demos."""
-        return int(self._win_cum[-1])
-
-    @property
-    def len_lang(self) -> int:
-        """Number of labelled demos (each one annotation)."""
-        return len(self.lang_text)
-
-    def __len__(self) -> int:
-        return self.len_vis
-
+    # ---- index (len_vis, vis_start, len_lang: WindowIndex; a labelled demo is one annotation)
     @property
     def num_frames(self) -> int:
         """Total frames over all demos."""
         return int(self.demo_len.sum())
-
-    def vis_start(self, index: np.ndarray | int) -> np.ndarray:
-        """Global frame id of the index-th valid window start, vectorised."""
-        index = np.asarray(index, dtype=np.int64)
-        if np.any((index < 0) | (index >= self.len_vis)):
-            raise IndexError(f"vis index out of range [0, {self.len_vis})")
-        demo = np.searchsorted(self._win_cum, index, side="right") - 1
-        return self.demo_start[demo] + (index - self._win_cum[demo])
 
     def demo_of(self, frame_ids: np.ndarray | int) -> np.ndarray:
         """Demo row of each global frame id."""

@@ -22,13 +22,12 @@ from models.mdt.mdtv import (
     build_token_encoder,
 )
 from models.mdt.pooling import MAPPooling
-from models.policy import Goal, Observation, PlayBatch, TrainBatch
+from models.policy import Goal
 from models.registry import build_policy
 from models.summary import parameter_breakdown
+from tests.test_models_mdt import INSTR, make_obs, make_play_batch
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
-
-INSTR = ["open the drawer", "push the red block left", "turn on the lamp", "lift the pink block"]
 
 
 def tiny_config(**overrides: object) -> MDTVConfig:
@@ -45,35 +44,6 @@ def tiny_config(**overrides: object) -> MDTVConfig:
         map=MAPConfig(n_heads=4),
     )
     return dataclasses.replace(cfg, **overrides)
-
-
-def make_obs(cfg: MDTVConfig, b: int, seed: int = 0) -> Observation:
-    g = torch.Generator().manual_seed(seed)
-    s, gr = cfg.image_size_static, cfg.image_size_gripper
-    return Observation(
-        rgb_static=torch.randint(0, 256, (b, s, s, 3), dtype=torch.uint8, generator=g),
-        rgb_gripper=torch.randint(0, 256, (b, gr, gr, 3), dtype=torch.uint8, generator=g),
-        robot_obs=torch.randn(b, 15, generator=g),
-    )
-
-
-def make_train_batch(cfg: MDTVConfig, b: int, lang: bool, seed: int = 0) -> TrainBatch:
-    g = torch.Generator().manual_seed(seed + 100)
-    obs = make_obs(cfg, b, seed)
-    s = cfg.image_size_static
-    return TrainBatch(
-        obs=obs,
-        actions=torch.rand(b, cfg.action_chunk, cfg.action_dim, generator=g) * 2 - 1,
-        goal_rgb_static=torch.randint(0, 256, (b, s, s, 3), dtype=torch.uint8, generator=g),
-        future_rgb_static=torch.randint(0, 256, (b, s, s, 3), dtype=torch.uint8, generator=g),
-        future_rgb_gripper=obs.rgb_gripper.clone(),
-        lang=[INSTR[i % len(INSTR)] for i in range(b)] if lang else None,
-    )
-
-
-def make_play_batch(cfg: MDTVConfig, b: int = 4) -> PlayBatch:
-    return PlayBatch(vis=make_train_batch(cfg, b, lang=False, seed=0),
-                     lang=make_train_batch(cfg, b, lang=True, seed=1))
 
 
 # ----- Perceiver --------------------------------------------------------------------------------

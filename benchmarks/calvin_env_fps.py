@@ -10,8 +10,9 @@ import time
 
 import numpy as np
 
-from platform.envs.calvin_env import CalvinEnvAdapter, CalvinEnvConfig
-from platform.eval import calvin_sequences as CS
+from platform.calvin import sequences as CS
+from platform.config.calvin import CalvinEnvConfig
+from platform.envs.calvin_env import CalvinEnvAdapter
 
 
 def steps_per_s(env: CalvinEnvAdapter, n: int, render_every: int) -> float:

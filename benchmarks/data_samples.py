@@ -14,8 +14,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from platform.config.calvin import CalvinDataConfig
 from platform.data.batching import PlayBatchSampler
-from platform.data.calvin import CalvinDataConfig, CalvinDataset
+from platform.data.calvin import CalvinDataset
 from tests.fixtures.calvin_official import write_official_calvin_split
 
 

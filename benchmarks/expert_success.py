@@ -4,7 +4,7 @@ Each trial resets to a random start state where the task applies (CALVIN's 192 i
 plus a block in the drawer, a stack, or a block lifted by the expert first, where a task needs
 it) and runs the expert once; success is the oracle holding at some step, as in CALVIN's
 evaluation. With --chains N it also runs the expert through the first N of CALVIN's official
-1000 evaluation sequences (platform/eval/calvin_sequences.py), 360 steps per task, stopping at
+1000 evaluation sequences (platform/calvin/sequences.py), 360 steps per task, stopping at
 the first failure, and prints how many chains it completes (feasibility on this table) and
 where each failed chain broke. Each chain has its own seed, so --workers does not change results.
 Run: python -m benchmarks.expert_success [--trials 20] [--seed 0] [--tasks a,b]
@@ -18,8 +18,8 @@ import time
 
 import numpy as np
 
+from platform.config.playtable import PlayTableConfig
 from platform.envs.playtable import tasks as T
-from platform.envs.playtable.config import PlayTableConfig
 from platform.envs.playtable.env import PlayTableEnv
 from platform.envs.playtable.expert import ScriptedExpert
 from platform.envs.playtable.trials import run_official_chain, trial
@@ -71,7 +71,7 @@ def run_chains(n: int, seed: int, workers: int, start: int = 0, retries: int = 0
 
 def get_chain_tasks(i: int) -> list[str]:
     """The five tasks of official chain i."""
-    from platform.eval.calvin_sequences import get_sequences
+    from platform.calvin.sequences import get_sequences
 
     return list(get_sequences(1000)[i][1])
 

@@ -14,7 +14,8 @@ import time
 
 import numpy as np
 
-from platform.envs.libero import MAX_STEPS, LiberoEnv, LiberoEnvConfig, canonical_suite
+from platform.config.libero import LiberoEnvConfig
+from platform.envs.libero import MAX_STEPS, LiberoEnv, canonical_suite
 
 
 def env_speed(suite: str, task: int, cfg: LiberoEnvConfig, n: int) -> tuple[float, float]:
@@ -39,7 +40,8 @@ def env_speed(suite: str, task: int, cfg: LiberoEnvConfig, n: int) -> tuple[floa
 def rollouts_per_hour(suite: str, task: int, workers: int, episodes: int, steps: int,
                       env_cfg: LiberoEnvConfig) -> dict:
     """The LIBERO protocol on `workers` Ray actors with a random act_fn; its metrics."""
-    from platform.eval.libero_protocol import LiberoEvalConfig, run_libero
+    from platform.config.libero import LiberoEvalConfig
+    from platform.eval.libero_protocol import run_libero
 
     def act_fn(obs: dict, texts: list[str], noise: np.ndarray) -> np.ndarray:
         return np.clip(noise * 0.3, -1, 1)

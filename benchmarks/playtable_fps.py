@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from platform.config.playtable import PlayTableConfig
 from platform.envs.playtable.collector import collect_part
-from platform.envs.playtable.config import PlayTableConfig
 from platform.envs.playtable.env import PlayTableEnv
 
 

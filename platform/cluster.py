@@ -1,14 +1,14 @@
 """Starting or joining Ray so that workers can import this project's `platform` package.
 
 Ray workers import the stdlib `platform` before any project code, so a task defined in
-`platform.*` only unpickles if the worker has the repo on its path (see stack.md).
+`platform.*` only unpickles if the worker has the repo on its path (docs/environment.md, "Ray workers need the project on PYTHONPATH").
 """
 
 from __future__ import annotations
 
 import os
 
-from platform.config import PROJECT_ROOT
+from platform.paths import PROJECT_ROOT
 
 # Kept out of the package Ray uploads to remote nodes. gitignore syntax: the leading "/"
 # anchors at the repo root; a bare "data" would also drop the package `platform/data/`.

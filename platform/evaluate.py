@@ -1,8 +1,9 @@
 """Evaluate a checkpoint: `python -m platform.evaluate <checkpoint-dir> [--set eval.x=v ...]`.
 
-Runs the CALVIN chain protocol (on the play table, or with `--benchmark calvin_env` on the
-official simulator) with a pool of Ray actors (one env each), batching the policy's inference
-across them; LIBERO suites for data.benchmark libero. `--untrained CONFIG` evaluates a freshly
+Runs the protocol of the benchmark that evaluates the checkpoint (platform/benchmarks: CALVIN
+chains on the play table, or with `--benchmark calvin_env` on the official simulator; LIBERO
+suites for data.benchmark libero) with a pool of Ray actors (one env each), batching the
+policy's inference across them. `--untrained CONFIG` evaluates a freshly
 initialised policy of that config instead, as the floor to compare against.
 """
 
@@ -15,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from platform.config import ConfigError, ExperimentConfig, finalize, load_config
+from platform import benchmarks
+from platform.config import ConfigError, ExperimentConfig, build_config, config_layers, load_config
 
 
 class PolicyRunner:
@@ -58,110 +60,14 @@ class PolicyRunner:
             self.policy.reset()
 
 
-def eval_target(cfg: ExperimentConfig) -> tuple[str, str]:
-    """(simulator, sequence mode) of a CALVIN-chain evaluation, with "auto" resolved."""
-    ev = cfg.eval
-    bench = ev.benchmark
-    if bench == "auto":
-        bench = "calvin_env" if cfg.data.benchmark == "calvin" else "playtable"
-    seqs = ev.sequences
-    if seqs == "auto":
-        seqs = "official" if bench == "calvin_env" else "playtable"
-    return bench, seqs
-
-
-def _instruction_source(cfg: ExperimentConfig, bench: str):
-    """task -> instruction sentence for the chosen simulator and `eval.instructions`."""
-    from platform.envs.playtable.language import TRAIN_INSTRUCTIONS, VAL_INSTRUCTIONS
-
-    ev = cfg.eval
-    if bench == "calvin_env":
-        from platform.envs.calvin_env import load_val_instructions
-
-        path = ev.calvin_env.annotations
-        official = Path(cfg.data.calvin.path) / "validation" / "lang_annotations" / "embeddings.npy"
-        if not path and cfg.data.benchmark == "calvin" and official.is_file():
-            path = str(official)  # the split's own rollout sentences, as CALVIN's eval uses
-        if path:
-            return load_val_instructions(path)
-        print("[eval] warning: no eval.calvin_env.annotations; using the play table's held-out "
-              "sentences, which are not all CALVIN's", flush=True)
-    if ev.instructions == "val":
-        return dict(VAL_INSTRUCTIONS)
-    return {t: s[0] for t, s in TRAIN_INSTRUCTIONS.items()}
-
-
 def run_protocol(policy, cfg: ExperimentConfig, use_ray: bool = True) -> dict:
-    """The benchmark's evaluation of `policy` under `cfg.eval`; plain dict of results."""
-    from platform.config import resolve_path
-    from platform.eval.chains import make_chains
-    from platform.eval.protocol import run_chains
-    from platform.eval.workers import PlayTableFactory, WorkerPool
-
-    ev = cfg.eval
-    if cfg.data.benchmark == "libero":
-        return _run_libero(policy, cfg, use_ray)
-    bench, seqs = eval_target(cfg)
-    if bench == "calvin_env":
-        try:
-            import calvin_env  # noqa: F401
-        except ImportError as err:
-            raise ConfigError("eval.benchmark calvin_env needs the official calvin_env package "
-                              "(README, 'Official CALVIN'); it is not importable") from err
-    chains = make_chains(seqs, ev.num_chains, ev.chain_length, ev.seed,
-                         cache_dir=resolve_path(cfg.data.root) / ".eval_sequences",
-                         task_set=getattr(cfg.env, "task_set", "articulated"))
-    if bench == "calvin_env":
-        from platform.envs.calvin_env import CalvinEnvFactory
-
-        factory = CalvinEnvFactory(ev.calvin_env)
-    else:
-        from platform.envs.playtable import tasks as T
-
-        task_set = getattr(cfg.env, "task_set", "articulated")
-        missing = sorted({t for c in chains for t in c.tasks} - set(T.task_set(task_set)))
-        if missing:
-            raise ConfigError(f"eval.sequences {seqs!r}: env.task_set {task_set!r} of the play table "
-                              f"lacks task(s) {missing}; use env.task_set=all or "
-                              f"eval.sequences=playtable")
-        factory = PlayTableFactory(cfg.env)
-    sentences = _instruction_source(cfg, bench)
-    missing = sorted({t for c in chains for t in c.tasks} - set(sentences))
-    if missing:
-        raise ConfigError(f"no {ev.instructions} instruction for task(s) {missing}"
-                          + ("; set eval.calvin_env.annotations" if bench == "calvin_env" else ""))
-    if use_ray:
-        from platform.cluster import init_ray
-
-        init_ray()
-    n_workers = min(ev.num_workers, ev.num_chains)
-    pool = WorkerPool(lambda: (factory,), n_workers, use_ray=use_ray,
-                      worker_cpus=ev.worker_cpus, max_restarts=ev.max_worker_restarts)
+    """The evaluation protocol of `cfg`'s benchmark run on `policy`: {"metrics", "details"}."""
+    bench = benchmarks.eval_benchmark(cfg)
+    if bench.check is not None:
+        bench.check(cfg)  # e.g. a missing simulator, before any worker or runner is built
     runner = PolicyRunner(policy)
     policy.reset()
-    try:
-        print(f"[eval] {len(chains)} {seqs} chains x {ev.chain_length} on {n_workers} {bench} "
-              f"workers, {ev.max_steps_per_task} steps per instruction", flush=True)
-        return run_chains(
-            chains, pool, runner, runner.chunk_shape, sentences.__getitem__,
-            ev.max_steps_per_task, ev.execute_steps, ev.seed,
-        )
-    finally:
-        pool.close()
-
-
-def _run_libero(policy, cfg: ExperimentConfig, use_ray: bool) -> dict:
-    """LIBERO suite evaluation (platform.eval.libero_protocol) of `policy` under `cfg.eval`."""
-    from platform.eval.libero_protocol import run_libero
-
-    ev = cfg.eval
-    suite = ev.libero.suite or cfg.data.libero.suite
-    if not suite:
-        raise ConfigError("config: eval.libero.suite (or data.libero.suite) must name the LIBERO suite")
-    runner = PolicyRunner(policy)
-    policy.reset()
-    return run_libero(runner, runner.chunk_shape, suite, ev.libero, ev.execute_steps, ev.num_workers,
-                      ev.seed, use_ray, ev.worker_cpus, ev.max_worker_restarts)
+    return bench.evaluate(runner, runner.chunk_shape, cfg, use_ray)
 
 
 def evaluate_checkpoint(ckpt: str | Path, cfg: ExperimentConfig | None = None, use_ray: bool = True) -> dict:
@@ -225,27 +131,12 @@ def apply_eval_time_overrides(policy, saved: ExperimentConfig, requested: Experi
 
 
 def evaluate_policy(policy, cfg: ExperimentConfig, use_ray: bool = True) -> dict:
-    """Run the protocol, print the metrics; return them with the per-chain `details`."""
+    """Run the protocol, print the metrics; return them with the per-rollout `details`."""
     result = run_protocol(policy, cfg, use_ray=use_ray)
-    if "episodes" in result:  # LIBERO: success rates per task and suite
-        m = result["metrics"]
-        print(f"[eval] {result['suite']} success rate {m['eval/success_rate']:.3f} "
-              f"({m['eval/num_episodes']} episodes, {m['eval/wall_s']:.0f}s)", flush=True)
-        for k in sorted(k for k in m if k.startswith("eval/task/")):
-            print(f"[eval]   {k[len('eval/task/'):]:<60} {m[k]:.2f} (n={m[k.replace('/task/', '/task_n/')]})")
-        return {**m, "details": result["episodes"]}
-    _print_metrics(result["metrics"])
-    return {**result["metrics"], "details": result["chains"]}
-
-
-def _print_metrics(metrics: dict) -> None:
-    srs = " ".join(f"{metrics[k]:.2f}" for k in sorted(metrics) if k.startswith("eval/sr_"))
-    print(f"[eval] avg_len {metrics['eval/avg_len']:.3f}  success at 1..5: {srs}  "
-          f"({metrics['eval/wall_s']:.0f}s, {metrics['eval/env_steps']} steps)", flush=True)
-    for k in sorted(metrics):
-        if k.startswith("eval/task/"):
-            n = metrics[k.replace("eval/task/", "eval/task_n/")]
-            print(f"[eval]   {k[len('eval/task/'):]:<22} {metrics[k]:.2f} (n={n})")
+    bench = benchmarks.eval_benchmark(cfg)
+    for line in bench.report(result) if bench.report is not None else []:
+        print(line, flush=True)
+    return {**result["metrics"], "details": result["details"]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -253,34 +144,30 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m platform.evaluate", description=__doc__)
     parser.add_argument("checkpoint", nargs="?", help="a checkpoint dir, or a run dir")
     parser.add_argument("--untrained", metavar="CONFIG", help="evaluate a fresh policy of CONFIG")
-    parser.add_argument("--benchmark", default=None, choices=["playtable", "libero", "calvin_env"],
-                        help="playtable/libero: override data.benchmark; calvin_env: evaluate "
-                             "CALVIN chains on the official simulator (eval.benchmark)")
+    parser.add_argument("--benchmark", default=None, metavar="NAME",
+                        help="the registered benchmark whose protocol evaluates (eval.benchmark), "
+                             "e.g. calvin_env for CALVIN chains on the official simulator")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--no-ray", action="store_true", help="run workers in-process")
     parser.add_argument("--out", help="write the results JSON here")
     args = parser.parse_args(argv)
-    if args.benchmark == "calvin_env":
-        args.overrides.insert(0, "eval.benchmark=calvin_env")
-    elif args.benchmark:
-        args.overrides.insert(0, f"data.benchmark={args.benchmark}")
+    if args.benchmark:
+        args.overrides.insert(0, f"eval.benchmark={args.benchmark}")
     try:
         if args.untrained:
             import torch
 
             from models.registry import build_policy
 
-            cfg = finalize(load_config(args.untrained, args.overrides))
+            cfg = benchmarks.finalize(load_config(args.untrained, args.overrides))
             torch.manual_seed(cfg.seed)
             policy = build_policy(cfg.policy, cfg.model)
             result = evaluate_policy(policy, cfg, use_ray=not args.no_ray)
         elif args.checkpoint:
             from platform.checkpoint import resolve_checkpoint_dir
-            from platform.config import build_config, override_layers, read_yaml
 
             ckpt = resolve_checkpoint_dir(args.checkpoint)
-            layers = [(str(ckpt / "config.yaml"), read_yaml(ckpt / "config.yaml"))]
-            cfg = finalize(build_config(layers + override_layers(args.overrides)))
+            cfg = benchmarks.finalize(build_config(config_layers(ckpt / "config.yaml", args.overrides)))
             result = evaluate_checkpoint(ckpt, cfg, use_ray=not args.no_ray)
         else:
             parser.error("give a checkpoint directory or --untrained CONFIG")

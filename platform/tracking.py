@@ -11,7 +11,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-from platform.config import PROJECT_ROOT
+from platform.files import atomic_write_text
+from platform.paths import PROJECT_ROOT
 
 PARENT_TAG = "mlflow.parentRunId"
 
@@ -122,9 +123,25 @@ def tracker_for(cfg) -> Tracker:
     return Tracker(cfg.tracking.resolved_uri(), cfg.tracking.experiment)
 
 
-def log_run_record(tracker: Tracker, run_id: str, cfg, config_yaml: str) -> None:
-    """The run record every run carries: resolved config as params and `config.yaml`."""
-    from platform.config import flatten, to_dict
+def log_run_record(tracker: Tracker, run_id: str, config_yaml: str) -> None:
+    """The run record every run carries: the resolved config as params and as `config.yaml`,
+    both from the same YAML text (the one the run trains with)."""
+    import yaml
 
-    tracker.log_params(run_id, flatten(to_dict(cfg)))
+    from platform.config import flatten
+
+    tracker.log_params(run_id, flatten(yaml.safe_load(config_yaml)))
     tracker.log_text(run_id, config_yaml, "config.yaml")
+
+
+def resume_or_start_run(tracker: Tracker, id_file: Path, name: str, tags: dict[str, str] | None = None,
+                        parent_run_id: str | None = None, resume: bool = True) -> tuple[str, bool]:
+    """The run whose id `id_file` records, if `resume` and it still exists; else a new run whose
+    id is written there (atomically). Returns (run id, whether it is new)."""
+    if resume and id_file.is_file():
+        run_id = id_file.read_text().strip()
+        if run_id and tracker.run_exists(run_id):
+            return run_id, False
+    run_id = tracker.start_run(name, parent_run_id=parent_run_id, tags=tags)
+    atomic_write_text(id_file, run_id)
+    return run_id, True

@@ -14,7 +14,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from platform.config import ExperimentConfig, cli_config, dump_yaml, resolve_path
+from platform import benchmarks
+from platform.cli import add_cluster_args, apply_cluster_args, cli_config
+from platform.config import ExperimentConfig, dump_yaml
+from platform.paths import resolve_path
 
 MetricsFn = Callable[[dict[str, float], int], None]
 
@@ -27,14 +30,8 @@ def default_run_dir(cfg: ExperimentConfig) -> Path:
 def build_sampler(cfg: ExperimentConfig):
     """The dataset and its deterministic step-indexed batch sampler."""
     from platform.data.batching import PlayBatchSampler
-    from platform.data.calvin import CalvinDataset
 
-    if cfg.data.benchmark == "libero":
-        from platform.data.libero import LiberoDataset
-
-        dataset = LiberoDataset(cfg.data.libero)
-    else:
-        dataset = CalvinDataset(cfg.data.calvin)
+    dataset = benchmarks.dataset(cfg)
     batch_lang = cfg.train.batch_lang if dataset.len_lang > 0 else 0
     sampler = PlayBatchSampler(dataset, cfg.train.batch_vis, batch_lang, seed=cfg.seed)
     return dataset, sampler
@@ -189,9 +186,7 @@ def run_experiment(
     on_metrics: MetricsFn | None = None,
 ) -> dict:
     """Dataset (collected if needed) -> training -> evaluation; returns the eval metrics."""
-    from platform.collect import ensure_dataset
-
-    ensure_dataset(cfg)
+    benchmarks.prepare(cfg)
     ckpt = train(cfg, run_dir, resume=resume, on_metrics=on_metrics)
     result: dict = {"checkpoint": str(ckpt)}
     if evaluate:
@@ -211,28 +206,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     parser.add_argument("--run-dir", default=None, help="default: runs/<name>/seed<k>")
     parser.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
-    parser.add_argument("--ray-address", help="Ray cluster for collection and evaluation actors")
-    parser.add_argument("--tracking-uri", help="MLflow tracking URI, e.g. http://mlflow:5000")
+    add_cluster_args(parser, "collection and evaluation actors")
     args = parser.parse_args(argv)
-    if args.tracking_uri:
-        args.overrides.append(f"tracking.uri={args.tracking_uri}")
-    if args.ray_address:  # init_ray reads it; the checkout ships to workers via runtime_env
-        import os
-
-        os.environ["RAY_ADDRESS"] = args.ray_address
-    cfg = cli_config(args.config, args.overrides)
+    cfg = cli_config(args.config, args.overrides + apply_cluster_args(args))
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
 
-    from platform.tracking import log_checkpoint, log_run_record, tracker_for
+    from platform.tracking import log_checkpoint, log_run_record, resume_or_start_run, tracker_for
 
     tracker = tracker_for(cfg)
-    run_id_file = run_dir / "mlflow_run_id"
-    run_id = run_id_file.read_text().strip() if args.resume and run_id_file.is_file() else None
-    if run_id is None or not tracker.run_exists(run_id):
-        run_id = tracker.start_run(f"{cfg.name}-seed{cfg.seed}", tags={"kind": "train"})
-        run_dir.mkdir(parents=True, exist_ok=True)
-        run_id_file.write_text(run_id)
-        log_run_record(tracker, run_id, cfg, dump_yaml(cfg))
+    run_id, new = resume_or_start_run(tracker, run_dir / "mlflow_run_id", f"{cfg.name}-seed{cfg.seed}",
+                                      tags={"kind": "train"}, resume=args.resume)
+    if new:
+        log_run_record(tracker, run_id, dump_yaml(cfg))
     try:
         result = run_experiment(
             cfg, run_dir, resume=args.resume, evaluate=not args.no_eval,

@@ -290,7 +290,8 @@ def test_set_normalization_rejects_wrong_length_statistics(name: str) -> None:
 
 
 def test_finalize_takes_chunk_from_the_model_and_default_foresight_without_mgf() -> None:
-    from platform.config import finalize, load_config
+    from platform.benchmarks import finalize
+    from platform.config import load_config
 
     dd = finalize(load_config("configs/playtable_smoke.yaml", ["policy=distill_d"]))
     assert isinstance(dd.model, DistillDConfig)
@@ -300,7 +301,7 @@ def test_finalize_takes_chunk_from_the_model_and_default_foresight_without_mgf()
 
 
 def test_evaluation_runs_chunks_of_eight_without_overrunning_the_step_budget() -> None:
-    from platform.envs.playtable.config import PlayTableConfig
+    from platform.config.playtable import PlayTableConfig
     from platform.eval.chains import generate_chains
     from platform.eval.protocol import run_chains
     from platform.eval.workers import ChainWorker, WorkerPool
@@ -326,13 +327,14 @@ def test_evaluation_runs_chunks_of_eight_without_overrunning_the_step_budget() -
 
 
 def test_baselines_sweep_lists_five_joint_variants_with_their_policies() -> None:
-    from platform.config import read_yaml, resolve_path
-    from platform.sweep import load_sweep, trial_config, validate_params, variant_settings
+    from platform.config import config_layers
+    from platform.sweep.spec import load_sweep, variant_settings
+    from platform.sweep.trials import plan_trials, trial_config
 
     spec = load_sweep("sweeps/baselines.yaml")
-    layers = [(spec.base, read_yaml(resolve_path(spec.base)))]
-    trials = validate_params(spec, layers, "sweeps/baselines.yaml")
-    names = [p["variant"] for p, _ in trials]
+    layers = config_layers(spec.base)
+    plans = plan_trials(spec, layers, "sweeps/baselines.yaml")
+    names = [p.params["variant"] for p in plans]
     assert names == ["mdt", "mdt_mgf_cla", "mt_act", "mt_act_mgf", "distill_d"]
     cfgs = {n: trial_config(layers, {"variant": n}, 0, "s", variant_settings(spec)) for n in names}
     assert [cfgs[n].policy for n in names] == ["mdt", "mdt", "mt_act", "mt_act", "distill_d"]
@@ -346,7 +348,8 @@ def test_variants_params_are_validated_with_clear_errors(tmp_path) -> None:
     import yaml
 
     from platform.config import ConfigError
-    from platform.sweep import load_sweep, main
+    from platform.sweep.cli import main
+    from platform.sweep.spec import load_sweep
 
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump({"name": "b", "base": "configs/playtable_smoke.yaml",
@@ -362,7 +365,7 @@ def test_baselines_sweep_dry_run_lists_every_trial() -> None:
     import subprocess
     import sys
 
-    from platform.config import PROJECT_ROOT
+    from platform.paths import PROJECT_ROOT
 
     out = subprocess.run([sys.executable, "-m", "platform.sweep", "sweeps/baselines.yaml", "--dry-run"],
                          capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=120)
@@ -374,8 +377,9 @@ def test_baselines_sweep_dry_run_lists_every_trial() -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["mt_act", "distill_d"])
 def test_platform_train_runs_a_baseline_and_its_checkpoint_alone_acts(name: str, tmp_path_factory) -> None:
+    from platform.benchmarks import finalize
     from platform.checkpoint import load_policy
-    from platform.config import finalize, load_config
+    from platform.config import load_config
     from platform.train import train
     from tests.fixtures.calvin_official import write_official_calvin_split
 

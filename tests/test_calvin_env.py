@@ -9,16 +9,17 @@ import contextlib
 import numpy as np
 import pytest
 
+from platform.calvin import rules as CR
+from platform.calvin import sequences as CS
+from platform.config.calvin import CalvinEnvConfig
 from platform.envs.calvin_env import (
     BLOCK_SLIDER_LEFT,
     BLOCK_SLIDER_RIGHT,
     BLOCK_TABLE,
     NEUTRAL_ROBOT_OBS,
-    CalvinEnvConfig,
     calvin_reset_state,
     load_val_instructions,
 )
-from platform.eval import calvin_sequences as CS
 
 
 @contextlib.contextmanager
@@ -59,7 +60,7 @@ def _calvin_style(cond: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_reset_state_matches_calvins_construction_for_all_192_states():
-    for cond in CS.initial_states():
+    for cond in CR.initial_states():
         robot, scene = calvin_reset_state(cond)
         want_robot, want_scene = _calvin_style(cond)
         np.testing.assert_array_equal(robot, want_robot)
@@ -71,7 +72,7 @@ def test_reset_state_matches_calvins_construction_for_all_192_states():
 
 
 def test_reset_state_is_seeded_by_the_state_and_overridable():
-    cond = CS.initial_states()[7]
+    cond = CR.initial_states()[7]
     a, b = calvin_reset_state(cond)[1], calvin_reset_state(dict(cond))[1]
     np.testing.assert_array_equal(a, b)
     c = calvin_reset_state(cond, seed=CS.initial_condition_seed(cond) + 1)[1]
@@ -137,7 +138,7 @@ def test_calvin_oracle_fires_through_the_worker_when_a_joint_is_moved(adapter, c
     from platform.eval.workers import ChainWorker
 
     worker = ChainWorker(lambda: (adapter, adapter.oracle))
-    cond = dict(CS.initial_states()[0], **change)
+    cond = dict(CR.initial_states()[0], **change)
     worker.start_chain(cond, CS.initial_condition_seed(cond))
     worker.start_task(task)
     idle = np.tile(np.r_[np.zeros(6), 1.0], (3, 1))

@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from platform.config.calvin import CalvinDataConfig
 from platform.data import cache as cache_mod
 from platform.data import keys as K
 from platform.data.batching import PlayBatchSampler
 from platform.data.cache import CalvinFormatError
-from platform.data.calvin import CalvinDataConfig, CalvinDataset, parse_statistics
+from platform.data.calvin import CalvinDataset, parse_statistics
 from platform.data.goal_sampling import (
     goal_offsets,
     sample_goal_offset,

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from platform.config.calvin import CalvinDataConfig
 from platform.data import keys as K
-from platform.data.calvin import CalvinDataConfig, CalvinDataset
+from platform.data.calvin import CalvinDataset
 from tests.fixtures.calvin_official import (
     decode_frame_id,
     frame_vectors,

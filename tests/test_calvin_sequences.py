@@ -7,7 +7,8 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from platform.eval import calvin_sequences as CS
+from platform.calvin import rules as CR
+from platform.calvin import sequences as CS
 from platform.eval.chains import make_chains, official_chains
 
 # calvin.md 2.2: the first of CALVIN's 1000 sequences (numpy 2.4.6, legacy RandomState)
@@ -26,45 +27,45 @@ def test_first_official_sequence_is_calvins():
 
 
 def test_task_table_has_calvins_34_tasks_in_dict_order_and_11_categories():
-    assert len(CS.TASKS) == 34 and set(CS.TASKS) == set(CS.TASK_CATEGORIES)
+    assert len(CR.TASKS) == 34 and set(CR.TASKS) == set(CR.TASK_CATEGORIES)
     # np.random.choice indexes the dict order, so the order is part of the algorithm
-    assert CS.TASKS[:2] == ("rotate_red_block_right", "rotate_red_block_left")
-    assert CS.TASKS[12:16] == ("move_slider_left", "move_slider_right", "open_drawer", "close_drawer")
-    assert CS.TASKS[25:] == ("place_in_slider", "place_in_drawer", "stack_block", "unstack_block",
+    assert CR.TASKS[:2] == ("rotate_red_block_right", "rotate_red_block_left")
+    assert CR.TASKS[12:16] == ("move_slider_left", "move_slider_right", "open_drawer", "close_drawer")
+    assert CR.TASKS[25:] == ("place_in_slider", "place_in_drawer", "stack_block", "unstack_block",
                              "turn_on_lightbulb", "turn_off_lightbulb", "turn_on_led", "turn_off_led",
                              "push_into_drawer")
-    assert sorted(set(CS.TASK_CATEGORIES.values())) == list(range(1, 12))
-    assert CS.TASK_CATEGORIES["push_red_block_left"] == CS.TASK_CATEGORIES["rotate_pink_block_right"]
-    assert len({CS.TASK_CATEGORIES[t] for t in ("turn_on_led", "turn_off_lightbulb")}) == 1
-    assert [len(CS.TASK_RULES[t]) for t in ("lift_red_block_slider", "place_in_slider",
+    assert sorted(set(CR.TASK_CATEGORIES.values())) == list(range(1, 12))
+    assert CR.TASK_CATEGORIES["push_red_block_left"] == CR.TASK_CATEGORIES["rotate_pink_block_right"]
+    assert len({CR.TASK_CATEGORIES[t] for t in ("turn_on_led", "turn_off_lightbulb")}) == 1
+    assert [len(CR.TASK_RULES[t]) for t in ("lift_red_block_slider", "place_in_slider",
                                             "place_in_drawer", "stack_block", "push_into_drawer")] \
         == [2, 6, 3, 6, 3]
 
 
 def test_there_are_192_initial_states_with_one_or_two_blocks_on_the_table():
-    states = CS.initial_states()
+    states = CR.initial_states()
     assert len(states) == 192 and len({tuple(s.items()) for s in states}) == 192
     for s in states:
-        where = [s[f"{c}_block"] for c in CS.BLOCKS]
+        where = [s[f"{c}_block"] for c in CR.BLOCKS]
         assert where.count("table") in (1, 2) and s["grasped"] == 0
         assert where.count("slider_left") <= 1 and where.count("slider_right") <= 1
 
 
 def test_a_task_counts_only_when_exactly_one_rule_matches():
-    state = dict(CS.initial_states()[0], red_block="grasped", blue_block="table",
+    state = dict(CR.initial_states()[0], red_block="grasped", blue_block="table",
                  pink_block="table", grasped=1)
-    assert len(CS.next_states(state, "stack_block")) == 2  # two blocks to stack on
-    assert not CS.is_valid_sequence(state, ["stack_block"])
+    assert len(CR.next_states(state, "stack_block")) == 2  # two blocks to stack on
+    assert not CR.is_valid_sequence(state, ["stack_block"])
     with pytest.raises(ValueError, match="matches 2 rules"):
-        CS.apply_task(state, "stack_block")
+        CR.apply_task(state, "stack_block")
     # push_into_drawer: only when the other two blocks are off the table
     s = dict(state, red_block="table", blue_block="slider_left", pink_block="slider_right",
              grasped=0, drawer="open")
-    assert CS.apply_task(s, "push_into_drawer")["red_block"] == "drawer"
-    assert not CS.next_states(dict(s, blue_block="table"), "push_into_drawer")
+    assert CR.apply_task(s, "push_into_drawer")["red_block"] == "drawer"
+    assert not CR.next_states(dict(s, blue_block="table"), "push_into_drawer")
     # lifting from the cabinet needs the door over the other side
-    assert not CS.next_states(dict(s, slider="left"), "lift_blue_block_slider")
-    assert CS.apply_task(dict(s, slider="right"), "lift_blue_block_slider")["grasped"] == 1
+    assert not CR.next_states(dict(s, slider="left"), "lift_blue_block_slider")
+    assert CR.apply_task(dict(s, slider="right"), "lift_blue_block_slider")["grasped"] == 1
 
 
 def test_sequences_are_deterministic_valid_and_use_five_categories():
@@ -73,11 +74,11 @@ def test_sequences_are_deterministic_valid_and_use_five_categories():
     assert a == CS.get_sequences(12) and len(a) == 12
     assert a != CS.get_sequences(12, seed=1)
     for state, tasks in a:
-        assert len(tasks) == 5 and CS.is_valid_sequence(state, tasks)
-        assert len({CS.TASK_CATEGORIES[t] for t in tasks}) == 5
+        assert len(tasks) == 5 and CR.is_valid_sequence(state, tasks)
+        assert len({CR.TASK_CATEGORIES[t] for t in tasks}) == 5
         s = state
         for t in tasks:
-            s = CS.apply_task(s, t)  # every step applicable: exactly one rule
+            s = CR.apply_task(s, t)  # every step applicable: exactly one rule
     assert [CS.get_sequence(i, 12) for i in range(12)] == a
 
 
@@ -118,20 +119,19 @@ def test_official_chains_carry_calvins_scene_seed_and_are_cached(tmp_path):
         make_chains("calvin", 8, 5, 0)
 
 
-def test_play_table_symbolic_model_agrees_with_calvins_on_official_chains():
-    """The play table's rules accept every official chain step by step (its feasibility)."""
+def test_play_table_oracle_and_the_sequence_generator_share_one_rule_table():
+    """The play table's tasks carry CALVIN's rules and categories (one table, not a copy), and
+    official chains step through those rules."""
     T = pytest.importorskip("platform.envs.playtable.tasks")
-    if not set(CS.TASKS) <= set(T.TASKS):
-        pytest.skip(f"the play table has {len(T.TASKS)} of CALVIN's 34 tasks")
-    for state in CS.initial_states():
-        for task in CS.TASKS:
-            assert len(T.matching_rules(task, state)) == len(CS.next_states(state, task)), (task, state)
-    # the play table evolves its own symbolic state; every step must stay feasible in it
+    assert T.TASKS == CR.TASKS
+    for task in CR.TASKS:
+        assert T.TASK_SPECS[task].rules == tuple(CR.TASK_RULES[task])
+        assert T.TASK_SPECS[task].calvin_category == CR.TASK_CATEGORIES[task]
     for state, tasks in CS.get_sequences(12):
         ours = dict(state)
         for task in tasks:
-            assert len(T.matching_rules(task, ours)) == 1, (task, ours)
-            ours = T.apply_task(task, ours)
+            assert len(CR.matching_rules(ours, task)) == 1, (task, ours)
+            ours = CR.apply_task(ours, task)
 
 
 @pytest.mark.slow
@@ -142,21 +142,18 @@ def test_all_1000_official_sequences_match_calvins_statistics():
     assert len(counts) == 34
     # calvin.md 2.2: place_in_slider 398, open_drawer 379; lift_*_drawer rarest at 17-23
     assert counts["place_in_slider"] == 398 and counts["open_drawer"] == 379
-    assert sorted(counts[f"lift_{c}_block_drawer"] for c in CS.BLOCKS) == [17, 23, 23]
+    assert sorted(counts[f"lift_{c}_block_drawer"] for c in CR.BLOCKS) == [17, 23, 23]
     per_state = Counter(tuple(s.items()) for s, _ in seqs)
     assert sorted(Counter(per_state.values()).items()) == [(5, 152), (6, 40)]
     assert seqs == CS.get_sequences(1000)  # the process pool does not change the result
 
 
 @pytest.mark.slow
-def test_every_official_chain_is_feasible_under_the_play_tables_rules():
-    """All 1000 CALVIN chains step through the play table's own symbolic rules (exactly one
-    matching rule per step), so none asks the play table for an impossible task."""
-    T = pytest.importorskip("platform.envs.playtable.tasks")
-    if not set(CS.TASKS) <= set(T.TASKS):
-        pytest.skip(f"the play table has {len(T.TASKS)} of CALVIN's 34 tasks")
+def test_every_official_chain_is_feasible_under_calvins_rules():
+    """All 1000 CALVIN chains step through the rule table (exactly one matching rule per
+    step), so none asks a simulator for an impossible task."""
     for state, tasks in CS.get_sequences(1000):
         s = dict(state)
         for task in tasks:
-            assert len(T.matching_rules(task, s)) == 1, (state, tasks, task)
-            s = T.apply_task(task, s)
+            assert len(CR.matching_rules(s, task)) == 1, (state, tasks, task)
+            s = CR.apply_task(s, task)

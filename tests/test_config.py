@@ -5,14 +5,9 @@ import sys
 
 import pytest
 
-from platform.config import (
-    PROJECT_ROOT,
-    ConfigError,
-    dump_yaml,
-    finalize,
-    from_resolved_dict,
-    load_config,
-)
+from platform.benchmarks import finalize
+from platform.config import ConfigError, dump_yaml, from_resolved_dict, load_config
+from platform.paths import PROJECT_ROOT
 
 SMOKE = PROJECT_ROOT / "configs" / "playtable_smoke.yaml"
 

@@ -7,7 +7,7 @@ import subprocess
 import pytest
 import yaml
 
-from platform.config import PROJECT_ROOT
+from platform.paths import PROJECT_ROOT
 
 DOCKER = PROJECT_ROOT / "docker"
 

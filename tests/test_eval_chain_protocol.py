@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from platform.config import ConfigError, finalize, load_config
-from platform.envs.playtable.config import PlayTableConfig
+from platform.benchmarks import finalize
+from platform.config import ConfigError, load_config
+from platform.config.playtable import PlayTableConfig
 from platform.eval.chains import Chain
 from platform.eval.protocol import run_chains
 from platform.eval.workers import ChainWorker, PlayTableFactory, WorkerPool
@@ -89,15 +90,15 @@ def test_a_play_table_config_still_builds_a_play_table_worker():
     assert type(w.env).__name__ == "PlayTableEnv"
 
 
-def test_eval_target_defaults_official_on_calvin_env_and_playtable_on_the_play_table():
-    from platform.evaluate import eval_target
+def test_eval_benchmark_is_calvin_env_for_calvin_data_and_the_play_table_for_play_data():
+    from platform.benchmarks import eval_benchmark
 
     smoke = finalize(load_config("configs/playtable_smoke.yaml"))
-    assert eval_target(smoke) == ("playtable", "playtable")
+    assert eval_benchmark(smoke).name == "playtable"
     cfg = finalize(load_config("configs/playtable_smoke.yaml", ["eval.benchmark=calvin_env"]))
-    assert eval_target(cfg) == ("calvin_env", "official")
+    assert eval_benchmark(cfg).name == "calvin_env"
     cfg = finalize(load_config("configs/calvin_d.yaml"))
-    assert eval_target(cfg) == ("calvin_env", "official")
+    assert eval_benchmark(cfg).name == "calvin_env"
     with pytest.raises(ConfigError, match="eval.sequences"):
         load_config(None, ["eval.sequences=calvin"])
 
@@ -167,10 +168,11 @@ class ExpertChainWorker(ChainWorker):
 @pytest.mark.slow
 def test_the_play_table_expert_completes_official_calvin_chains():
     """Feasibility of CALVIN's own chains on the play table, with its 34-task expert."""
+    from platform.calvin import rules as CR
+    from platform.calvin import sequences as CS
     from platform.envs.playtable import tasks as T
-    from platform.eval import calvin_sequences as CS
 
-    if not set(CS.TASKS) <= set(T.TASKS):
+    if not set(CR.TASKS) <= set(T.TASKS):
         pytest.skip(f"the play table has {len(T.TASKS)} of CALVIN's 34 tasks")
     chains = []
     for i in range(3):  # the first three of CALVIN's 1000

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
+from platform.calvin import rules as R
+from platform.config.playtable import PlayTableConfig
 from platform.envs.playtable import tasks as T
-from platform.envs.playtable.config import PlayTableConfig
 from platform.envs.playtable.expert import ScriptedExpert
 from platform.eval.chains import generate_chains
 from platform.eval.protocol import run_chains
@@ -44,9 +45,9 @@ def test_chains_are_deterministic_feasible_and_never_repeat_a_category():
     for chain in a:
         state = dict(chain.initial_state)
         for prev, task in zip((None,) + chain.tasks, chain.tasks, strict=False):
-            assert T.is_applicable(task, state)
+            assert R.is_applicable(state, task)
             assert prev is None or T.TASK_SPECS[prev].category != T.TASK_SPECS[task].category
-            state = T.apply_task(task, state)
+            state = R.apply_task(state, task)
 
 
 def test_a_policy_that_does_nothing_fails_every_first_instruction():

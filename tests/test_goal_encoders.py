@@ -324,7 +324,8 @@ def test_shipped_calvin_embeddings_feed_the_precomputed_table(tmp_path) -> None:
     """A CALVIN split's language.emb and validation embeddings.npy become the policy's table."""
     import numpy as np
 
-    from platform.data.calvin import CalvinDataConfig, CalvinDataset
+    from platform.config.calvin import CalvinDataConfig
+    from platform.data.calvin import CalvinDataset
     from platform.data.lang_embeddings import shipped_lang_embeddings
     from tests.fixtures.calvin_official import write_official_calvin_split
 

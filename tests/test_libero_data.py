@@ -10,10 +10,10 @@ import pytest
 
 h5py = pytest.importorskip("h5py")
 
+from platform.config.libero import LiberoDataConfig  # noqa: E402
 from platform.data import keys as K  # noqa: E402
 from platform.data.batching import PlayBatchSampler  # noqa: E402
 from platform.data.libero import (  # noqa: E402
-    LiberoDataConfig,
     LiberoDataset,
     LiberoFormatError,
     language_from_bddl,
@@ -216,7 +216,8 @@ def test_platform_train_on_libero_action_free_then_init_from(libero_dir: Path, t
     import torch
 
     from models.registry import build_policy
-    from platform.config import finalize, load_config
+    from platform.benchmarks import finalize
+    from platform.config import load_config
     from platform.train import init_weights_from, train
 
     common = [

@@ -13,9 +13,10 @@ import numpy as np
 import pybullet as p
 import pytest
 
+from platform.config.playtable import PlayTableConfig
 from platform.envs.playtable import scene as S
+from platform.envs.playtable import states as ST
 from platform.envs.playtable import tasks as T
-from platform.envs.playtable.config import PlayTableConfig
 from platform.envs.playtable.env import (
     ARM_JOINTS,
     FINGER_JOINTS,
@@ -148,7 +149,7 @@ def test_lift_needs_the_robot_as_only_contact_and_the_named_start_surface(scene)
     assert ORACLE.get_task_info(start, _info(env)) == {"lift_pink_block_slider"}
     # from the drawer (drawer_link)
     _release(env)
-    x, y, z = T.drawer_spots(0.22)[0]
+    x, y, z = ST.drawer_spots(0.22)[0]
     _put(env, "pink", (x, y, z - 0.0015))
     start = _info(env)
     assert ("table", "drawer_link") in start["blocks"]["pink_block"]["contacts"]
@@ -163,9 +164,9 @@ def test_place_needs_a_held_block_released_onto_the_named_link(scene):
     start = _info(env)
     _release(env)
     x, y = S.SLIDER_SPOTS["slider_right"]
-    _put(env, "red", (x, y, T.SLIDER_Z - 0.0015))
+    _put(env, "red", (x, y, ST.SLIDER_Z - 0.0015))
     assert ORACLE.get_task_info(start, _info(env)) == {"place_in_slider"}
-    x, y, z = T.drawer_spots(0.22)[1]
+    x, y, z = ST.drawer_spots(0.22)[1]
     _put(env, "red", (x, y, z - 0.0015))
     assert ORACLE.get_task_info(start, _info(env)) == {"place_in_drawer"}
     _hold(env, "red", (x, y, z - 0.0015))  # still in the hand: not placed
@@ -179,7 +180,7 @@ def test_stack_and_unstack_need_block_only_contacts_and_a_still_block(scene):
     env = scene
     start = _info(env)
     blue = np.array(p.getBasePositionAndOrientation(env.blocks["blue"], physicsClientId=env.cid)[0])
-    on_top = blue + [0, 0, 2 * T.BLOCK_HALF - 0.0005]
+    on_top = blue + [0, 0, 2 * ST.BLOCK_HALF - 0.0005]
     _put(env, "red", on_top)
     stacked = _info(env)
     assert ORACLE.get_task_info(start, stacked) >= {"stack_block"}
@@ -210,7 +211,7 @@ def test_push_into_drawer_needs_table_start_drawer_end_and_no_robot_contact(scen
     env = scene
     start = _info(env)
     red = _red(env)
-    x, y, z = T.drawer_spots(0.22)[2]
+    x, y, z = ST.drawer_spots(0.22)[2]
     _put(env, "red", (x, y, z - 0.0015))
     assert ORACLE.get_task_info(start, _info(env)) == {"push_into_drawer"}
     _hold(env, "red", (x, y, z - 0.0015))  # the robot still touches it
@@ -218,6 +219,6 @@ def test_push_into_drawer_needs_table_start_drawer_end_and_no_robot_contact(scen
     _release(env)
     # a block that started on the cabinet floor does not count
     _put(env, "red", red)
-    pink_in_drawer = T.drawer_spots(0.22)[0]
+    pink_in_drawer = ST.drawer_spots(0.22)[0]
     _put(env, "pink", (pink_in_drawer[0], pink_in_drawer[1], pink_in_drawer[2] - 0.0015))
     assert ORACLE.get_task_info(start, _info(env)) == set()

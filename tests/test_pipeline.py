@@ -12,9 +12,10 @@ import urllib.request
 import pytest
 import yaml
 
-from platform.config import PROJECT_ROOT, ConfigError
-from platform.pipeline import load_pipeline
-from platform.pipeline import main as pipeline_main
+from platform.config import ConfigError
+from platform.paths import PROJECT_ROOT
+from platform.pipeline.cli import main as pipeline_main
+from platform.pipeline.spec import load_pipeline
 
 TINY = [
     "env.image_size_static=32", "env.image_size_gripper=32",
@@ -69,8 +70,8 @@ def data_root(tmp_path_factory):
 
 def test_shipped_pipelines_parse_resolve_and_name_real_paper_rows(tmp_path, mlflow_uri):
     from models.registry import REGISTRY
-    from platform.compare import paper_row
-    from platform.pipeline import PipelineRunner
+    from platform.pipeline.compare import paper_row
+    from platform.pipeline.runner import PipelineRunner
 
     checked = 0
     for path in sorted((PROJECT_ROOT / "pipelines").glob("*.yaml")):

@@ -2,8 +2,8 @@
 
 import pytest
 
-from platform.compare import compare_stages, judge, load_paper_tables, paper_row
 from platform.config import ConfigError
+from platform.pipeline.compare import compare_stages, judge, load_paper_tables, paper_row
 from platform.tracking import Tracker
 
 
@@ -36,7 +36,7 @@ def tracker(mlflow_uri):
 
 
 def _verdict(tracker, night):
-    (row,) = compare_stages(tracker, "nightly", night, ["mdt"], None, PARAMS)["rows"]
+    (row,) = compare_stages(tracker, "nightly", night, ["mdt"], None, PARAMS, {"eval/avg_len": "max"})["rows"]
     return row
 
 

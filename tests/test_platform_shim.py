@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 import platform
-from platform.config import PROJECT_ROOT
+from platform.paths import PROJECT_ROOT
 
 
 def _stdlib(expr: str) -> str:

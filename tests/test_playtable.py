@@ -7,8 +7,10 @@ import copy
 import numpy as np
 import pytest
 
+from platform.calvin import rules as R
+from platform.config.playtable import PlayTableConfig
+from platform.envs.playtable import states as ST
 from platform.envs.playtable import tasks as T
-from platform.envs.playtable.config import PlayTableConfig
 from platform.envs.playtable.env import PlayTableEnv
 from platform.envs.playtable.language import TRAIN_INSTRUCTIONS, VAL_INSTRUCTIONS
 
@@ -137,25 +139,25 @@ def test_oracle_detects_led_toggle_on_button_press_and_ignores_small_moves(env):
 
 def test_symbolic_round_trip_through_scene_obs_and_env(env):
     rng = np.random.default_rng(0)
-    states = T.articulated_initial_states()
+    states = R.articulated_states()
     assert len(states) == 16
     for sym in states:
-        so = T.scene_obs_from_symbolic(sym, rng)
-        assert T.symbolic_from_scene_obs(so, blocks=False) == sym
+        so = ST.scene_obs_from_symbolic(sym, rng)
+        assert ST.symbolic_from_scene_obs(so, blocks=False) == sym
         obs = env.reset(state={"symbolic": sym}, render=False)
-        assert T.symbolic_from_scene_obs(obs["scene_obs"], blocks=False) == sym
+        assert ST.symbolic_from_scene_obs(obs["scene_obs"], blocks=False) == sym
         xy = so[6:24].reshape(3, 6)[:, :2]
         assert min(np.linalg.norm(xy[i] - xy[j]) for i in range(3) for j in range(i)) >= 0.08
 
 
 def test_all_192_calvin_initial_states_are_realised_physically_and_read_back():
-    states = T.all_initial_states()
+    states = R.initial_states()
     assert len(states) == 192 and len({tuple(sorted(s.items())) for s in states}) == 192
     e = PlayTableEnv(PlayTableConfig(**SMALL, task_set="all"))
     rng = np.random.default_rng(0)
     for sym in states:
         obs = e.reset(seed=int(rng.integers(2**31)), state={"symbolic": sym}, render=False)
-        assert T.symbolic_from_scene_obs(obs["scene_obs"]) == sym
+        assert ST.symbolic_from_scene_obs(obs["scene_obs"]) == sym
         info = e.get_info()
         for name, b in info["blocks"].items():
             surface = {"table": "base_link", "slider_left": "plank_link", "slider_right": "plank_link"}[sym[name]]
@@ -172,7 +174,7 @@ def test_block_states_beyond_the_initial_ones_are_realised_too():
                    {"red_block": "stacked_top", "blue_block": "stacked_bottom", "pink_block": "table"},
                    {"red_block": "table", "blue_block": "table", "pink_block": "table"}):
         obs = e.reset(seed=1, state={"symbolic": {**base, **blocks}}, render=False)
-        assert T.symbolic_from_scene_obs(obs["scene_obs"]) == {**base, **blocks}
+        assert ST.symbolic_from_scene_obs(obs["scene_obs"]) == {**base, **blocks}
     with pytest.raises(ValueError, match="grasped"):
         e.reset(state={"symbolic": {**base, "red_block": "grasped", "blue_block": "table", "pink_block": "table"}})
     e.close()
@@ -189,20 +191,20 @@ def test_symbolic_rules_preconditions_effects_and_categories():
     assert len({s.calvin_category for s in T.TASK_SPECS.values()}) == 11
     assert T.TASK_SPECS["turn_on_led"].calvin_category == T.TASK_SPECS["turn_off_lightbulb"].calvin_category
     sym = {"led": 0, "lightbulb": 1, "slider": "right", "drawer": "closed"}
-    assert T.is_applicable("open_drawer", sym) and not T.is_applicable("close_drawer", sym)
-    assert T.apply_task("open_drawer", sym) == {**sym, "drawer": "open"}
+    assert R.is_applicable(sym, "open_drawer") and not R.is_applicable(sym, "close_drawer")
+    assert R.apply_task(sym, "open_drawer") == {**sym, "drawer": "open"}
     with pytest.raises(ValueError):
-        T.apply_task("turn_on_lightbulb", sym)
+        R.apply_task(sym, "turn_on_lightbulb")
     full = {**sym, "red_block": "table", "blue_block": "slider_left", "pink_block": "table", "grasped": 0}
-    lifted = T.apply_task("lift_red_block_table", full)
+    lifted = R.apply_task(full, "lift_red_block_table")
     assert lifted["red_block"] == "grasped" and lifted["grasped"] == 1
-    assert not T.is_applicable("open_drawer", lifted)  # nothing but place/stack with a block in hand
-    assert T.apply_task("stack_block", lifted)["pink_block"] == "stacked_bottom"
-    assert T.apply_task("place_in_slider", lifted)["red_block"] == "slider_right"  # CALVIN's rule
-    assert T.is_applicable("lift_blue_block_slider", full)  # door right: slider_left is reachable
-    assert not T.is_applicable("lift_blue_block_slider", {**full, "slider": "left"})
+    assert not R.is_applicable(lifted, "open_drawer")  # nothing but place/stack with a block in hand
+    assert R.apply_task(lifted, "stack_block")["pink_block"] == "stacked_bottom"
+    assert R.apply_task(lifted, "place_in_slider")["red_block"] == "slider_right"  # CALVIN's rule
+    assert R.is_applicable(full, "lift_blue_block_slider")  # door right: slider_left is reachable
+    assert not R.is_applicable({**full, "slider": "left"}, "lift_blue_block_slider")
     with pytest.raises(ValueError, match="2 rules"):  # two blocks on the table: stack on which?
-        T.apply_task("stack_block", {**lifted, "blue_block": "table"})
+        R.apply_task({**lifted, "blue_block": "table"}, "stack_block")
 
 
 def test_instructions_cover_every_task_and_share_key_words():

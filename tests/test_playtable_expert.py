@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import yaml
 
+from platform.calvin import rules as R
+from platform.config.playtable import PlayTableConfig
 from platform.envs.playtable import tasks as T
 from platform.envs.playtable.collector import collect_split
-from platform.envs.playtable.config import PlayTableConfig
 from platform.envs.playtable.env import PlayTableEnv
 from platform.envs.playtable.expert import ScriptedExpert
 
@@ -39,11 +40,11 @@ def test_expert_succeeds_90_percent_for_each_task_from_varied_starts(env, task):
     expert, oracle = ScriptedExpert(env), T.TaskOracle()
     ok, lengths = 0, []
     for trial in range(TRIALS):
-        states = [s for s in T.articulated_initial_states() if T.is_applicable(task, s)]
+        states = [s for s in R.articulated_states() if R.is_applicable(s, task)]
         sym = states[int(rng.integers(len(states)))]
         env.reset(seed=int(rng.integers(2**31)), state={"symbolic": sym}, render=False)
         if trial % 2:  # start where another task left the robot
-            pre = [t for t in T.ARTICULATED_TASKS if T.is_applicable(t, sym)
+            pre = [t for t in T.ARTICULATED_TASKS if R.is_applicable(sym, t)
                    and T.TASK_SPECS[t].category != T.TASK_SPECS[task].category]
             _run(env, expert, pre[int(rng.integers(len(pre)))], rng)
         start = env.get_info()

@@ -6,9 +6,11 @@ import subprocess
 import pytest
 import yaml
 
-from platform.compare import compare_stages
-from platform.pipeline import load_pipeline
-from platform.report import write_report
+from platform.benchmarks.calvin_chains import chain_metrics
+from platform.config import load_config
+from platform.pipeline.compare import compare_stages
+from platform.pipeline.report import write_report
+from platform.pipeline.spec import load_pipeline
 from platform.tracking import Tracker
 
 
@@ -40,8 +42,10 @@ def report(tmp_path, mlflow_uri):
     for values in ([1.0, 1.1], [1.05, 0.95]):
         _night(tracker, "mdt", values)
     tonight = _night(tracker, "mdt", [0.4, 0.5])
-    compare = compare_stages(tracker, "rep", tonight, ["mdt"], spec, {"min_band": 0.1})
-    html, md = write_report(tracker, spec, tonight, ["mdt"], compare, tmp_path / "out", {})
+    chains = chain_metrics(load_config("configs/playtable_smoke.yaml"))  # what the stages look up
+    compare = compare_stages(tracker, "rep", tonight, ["mdt"], spec, {"min_band": 0.1},
+                             {chains.primary: chains.mode})
+    html, md = write_report(tracker, spec, tonight, ["mdt"], compare, tmp_path / "out", {}, list(chains.table))
     return html, md
 
 

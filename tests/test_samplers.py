@@ -253,8 +253,9 @@ TINY_MODEL = [
 def tiny_checkpoint(tmp_path):
     """A checkpoint written with write_checkpoint from a freshly initialised smoke-type policy."""
     from models.registry import build_policy
+    from platform.benchmarks import finalize
     from platform.checkpoint import write_checkpoint
-    from platform.config import dump_yaml, finalize, load_config
+    from platform.config import dump_yaml, load_config
 
     cfg = finalize(load_config("configs/playtable_smoke.yaml", TINY_MODEL))
     torch.manual_seed(0)
@@ -265,7 +266,8 @@ def tiny_checkpoint(tmp_path):
 
 
 def _requested(ckpt, overrides: list[str]):
-    from platform.config import build_config, finalize, override_layers, read_yaml
+    from platform.benchmarks import finalize
+    from platform.config import build_config, override_layers, read_yaml
 
     layers = [(str(ckpt / "config.yaml"), read_yaml(ckpt / "config.yaml"))]
     return finalize(build_config(layers + override_layers(overrides)))
@@ -318,22 +320,20 @@ def test_evaluate_cli_rejects_an_architecture_override_before_running(tiny_check
 
 
 def test_sampling_sweep_trials_share_one_training_run(tmp_path) -> None:
-    from platform.config import read_yaml, resolve_path
-    from platform.sweep import (
-        load_sweep,
-        shared_train_dir,
-        split_eval_time_params,
-        trial_config,
-        validate_params,
-    )
+    from platform.config import config_layers, from_yaml
+    from platform.sweep.spec import load_sweep
+    from platform.sweep.trials import plan_trials, shared_train_dir, split_eval_time_params, trial_config
 
     spec = load_sweep("sweeps/sampling.yaml")
-    layers = [(spec.base, read_yaml(resolve_path(spec.base)))]
-    trials = validate_params(spec, layers, "sweeps/sampling.yaml")
-    assert len(trials) == 8
+    layers = config_layers(spec.base)
+    plans = plan_trials(spec, layers, "sweeps/sampling.yaml")
+    assert len(plans) == 8
     model = trial_config(layers, {}, 0, "test").model
-    dirs = {shared_train_dir(tmp_path, p, model, s) for p, s in trials}
+    dirs = {shared_train_dir(tmp_path, p.params, model, p.seed) for p in plans}
     assert dirs == {tmp_path / "train" / "base_seed0"}
+    # the driver resolved the shared training once: the same config for every trial
+    assert {p.train_key for p in plans} == {"base_seed0"} and len({p.train_yaml for p in plans}) == 1
+    assert from_yaml(plans[0].train_yaml).model.diffusion == model.diffusion
     train, sampling = split_eval_time_params(
         {"model.mgf.mask_ratio": 0.5, "model.diffusion.sampler": "heun"}, model)
     assert train == {"model.mgf.mask_ratio": 0.5} and sampling == {"model.diffusion.sampler": "heun"}
@@ -346,7 +346,7 @@ def test_sampling_sweep_trains_once_and_logs_each_evaluation_as_a_child_run(tmp_
     import yaml
     from mlflow.tracking import MlflowClient
 
-    from platform.sweep import main as sweep_main
+    from platform.sweep.cli import main as sweep_main
     from tests.test_sweep_e2e import TINY
 
     path = tmp_path / "tiny_sampling.yaml"

@@ -14,8 +14,8 @@ needs_crontab = pytest.mark.skipif(shutil.which("crontab") is None,
 
 @needs_crontab
 def test_schedule_installs_lists_and_removes_a_real_cron_entry(tmp_path, capsys):
-    from platform import schedule
-    from platform.pipeline import main
+    from platform.pipeline import schedule
+    from platform.pipeline.cli import main
 
     name = f"sched_test_{os.getpid()}"
     path = tmp_path / "p.yaml"
@@ -45,8 +45,8 @@ def test_schedule_installs_lists_and_removes_a_real_cron_entry(tmp_path, capsys)
 
 
 def test_bad_time_is_refused_before_touching_crontab(tmp_path, capsys):
-    from platform.pipeline import main
-    from platform.schedule import parse_at
+    from platform.pipeline.cli import main
+    from platform.pipeline.schedule import parse_at
 
     with pytest.raises(ConfigError, match="expected HH:MM"):
         parse_at("25:00")
@@ -55,7 +55,7 @@ def test_bad_time_is_refused_before_touching_crontab(tmp_path, capsys):
 
 
 def test_systemd_units_match_the_cron_command(tmp_path):
-    from platform.pipeline import main
+    from platform.pipeline.cli import main
 
     assert main(["schedule", "pipelines/nightly.yaml", "--at", "02:00", "--systemd", str(tmp_path)]) == 0
     timer = (tmp_path / "mdt-pipeline-nightly.timer").read_text()

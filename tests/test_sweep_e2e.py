@@ -7,9 +7,9 @@ import sys
 import pytest
 import yaml
 
-from platform.config import PROJECT_ROOT
-from platform.sweep import load_sweep
-from platform.sweep import main as sweep_main
+from platform.paths import PROJECT_ROOT
+from platform.sweep.cli import main as sweep_main
+from platform.sweep.spec import load_sweep
 
 pytestmark = pytest.mark.slow
 
@@ -49,14 +49,14 @@ def test_dry_run_lists_every_trial_without_running(tmp_path):
 
 
 def test_every_shipped_sweep_file_validates_against_its_base_config():
-    from platform.config import read_yaml, resolve_path
-    from platform.sweep import validate_params
+    from platform.config import config_layers
+    from platform.sweep.trials import plan_trials
 
     for path in sorted((PROJECT_ROOT / "sweeps").glob("*.yaml")):
         spec = load_sweep(path)
         assert spec.params, path
-        trials = validate_params(spec, [(spec.base, read_yaml(resolve_path(spec.base)))], str(path))
-        assert spec.search.algorithm == "optuna" or len(trials) >= 3, path
+        plans = plan_trials(spec, config_layers(spec.base), str(path))
+        assert spec.search.algorithm == "optuna" or len(plans) >= 3, path
 
 
 def test_sweep_file_with_unknown_param_key_stops_before_running(tmp_path, capsys):

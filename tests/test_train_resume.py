@@ -3,8 +3,9 @@
 import pytest
 import torch
 
+from platform.benchmarks import finalize
 from platform.checkpoint import latest_checkpoint, load_policy
-from platform.config import finalize, load_config
+from platform.config import load_config
 from platform.train import train
 from tests.fixtures.calvin_official import write_official_calvin_split
 

@@ -1,17 +1,20 @@
-"""Memory-mapped frame cache of a CALVIN-format split (one-time conversion).
+"""Memory-mapped caches of datasets (one-time conversion): the one way the project builds them.
 
 CALVIN stores one `episode_XXXXXXX.npz` per frame; reading ~16 of them per training window is
 what made the authors' loader disk-bound (digest mdt_reference_impl.md 4.1, PR #8). We convert a
 split once into one `.npy` per key (rows = frames sorted by id) and gather batches from
 memory maps.
 
-Layout of a cache directory:
-    frame_ids.npy            (N,) int64, sorted; row r holds frame frame_ids[r]
-    <key>.npy                (N, ...) for key in CACHE_KEYS, written with open_memmap
-    fingerprint.json         written last; a directory without a matching one is not a cache
+Layout of a cache directory (`build_cache_once`; the CALVIN frame cache and the LIBERO demo
+cache both use it):
+    <key>.npy                one array per key, written with open_memmap
+    fingerprint.json         written last: what the cache was built from and every array's
+                             shape; a directory without a matching one is not a cache
+A CALVIN frame cache also holds frame_ids.npy ((N,) int64, sorted; row r holds frame
+frame_ids[r]) and <key>.npy (N, ...) for key in CACHE_KEYS.
 
-Builds go into a sibling temp directory and are renamed into place, so a crashed build never
-leaves a directory at the cache path that looks valid.
+Builds go into a sibling temp directory under a lock and are renamed into place, so a crashed
+build never leaves a directory at the cache path that looks valid.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ import numpy as np
 CACHE_KEYS = ("rgb_static", "rgb_gripper", "rel_actions", "robot_obs", "scene_obs")
 # vectors are stored as float32 whatever the npz holds (real dumps may be float64)
 FLOAT_KEYS = ("rel_actions", "robot_obs", "scene_obs")
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: fingerprint.json lists every array's shape (one format for every cache)
 FINGERPRINT_FILE = "fingerprint.json"
 
 
@@ -114,23 +117,63 @@ class FrameCache:
 
 
 def is_valid_cache(cache_dir: Path, fingerprint: dict) -> bool:
-    """True when `cache_dir` holds a complete cache built from the split `fingerprint` names."""
+    """True when `cache_dir` holds a complete cache built from the source `fingerprint` names:
+    its fingerprint.json matches and every array it lists opens with the recorded shape."""
     try:
         with open(cache_dir / FINGERPRINT_FILE) as f:
             stored = json.load(f)
-        if stored.get("source") != fingerprint:
+        if stored.get("source") != fingerprint or not stored.get("arrays"):
             return False
-        n = fingerprint["n_frames"]
-        ids = np.load(cache_dir / "frame_ids.npy", mmap_mode="r")
-        if ids.shape != (n,):
-            return False
-        for key in CACHE_KEYS:
+        for key, shape in stored["arrays"].items():
             arr = np.load(cache_dir / f"{key}.npy", mmap_mode="r")  # raises if truncated
-            if arr.shape[0] != n or list(arr.shape[1:]) != stored["shapes"][key]:
+            if list(arr.shape) != shape:
                 return False
         return True
-    except (OSError, ValueError, KeyError, TypeError, json.JSONDecodeError):
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, json.JSONDecodeError):
         return False
+
+
+def build_cache_once(cache_dir: str | Path, fingerprint: dict,
+                     build: Callable[[Path], dict[str, list[int]]]) -> Path:
+    """The memory-mapped cache at `cache_dir`: reused if it matches `fingerprint`, else built.
+
+    `build(tmp)` writes one `<key>.npy` per array into the empty folder `tmp` and returns
+    {key: full shape}. Concurrent callers (e.g. DDP ranks, parallel trials) serialise on
+    `<cache_dir>.lock`, so one builds and the others reuse its result; the build goes into a
+    sibling temp folder, `fingerprint.json` is written last, and the folder is renamed into
+    place, so a crashed build never leaves a folder at `cache_dir` that looks valid.
+    """
+    cache_dir = Path(cache_dir)
+    if is_valid_cache(cache_dir, fingerprint):
+        return cache_dir
+    try:
+        cache_dir.parent.mkdir(parents=True, exist_ok=True)
+        lock = open(cache_dir.parent / f".{cache_dir.name}.lock", "w")
+    except OSError as e:
+        raise OSError(
+            f"cannot create the cache next to {cache_dir} ({e}); set cache_dir to a writable folder"
+        ) from e
+    with lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if is_valid_cache(cache_dir, fingerprint):  # built by another process meanwhile
+            return cache_dir
+        _remove_stale_temp_dirs(cache_dir)
+        tmp = cache_dir.parent / f".{cache_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        try:
+            tmp.mkdir(parents=True)
+            arrays = build(tmp)
+            with open(tmp / FINGERPRINT_FILE, "w") as f:  # last: marks the build complete
+                json.dump({"source": fingerprint, "arrays": arrays}, f)
+                f.flush()
+                os.fsync(f.fileno())
+            if cache_dir.exists():  # stale or invalid: move it aside first (rename is atomic)
+                trash = cache_dir.parent / f".{cache_dir.name}.old-{uuid.uuid4().hex[:8]}"
+                os.rename(cache_dir, trash)
+                shutil.rmtree(trash, ignore_errors=True)
+            os.rename(tmp, cache_dir)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)  # no-op after a successful rename
+    return cache_dir
 
 
 def open_or_build_cache(
@@ -143,46 +186,12 @@ def open_or_build_cache(
     workers: int = 4,
     log: Callable[[str], None] | None = None,
 ) -> FrameCache:
-    """Reuse the cache at `cache_dir` if it matches `fingerprint`, else (re)build it.
-
-    Concurrent callers (e.g. DDP ranks) serialise on `<cache_dir>.lock`, so one converts and the
-    others reuse its result.
-    """
-    cache_dir = Path(cache_dir)
+    """The frame cache of a CALVIN split: reused if it matches `fingerprint`, else converted
+    from the per-frame npz files (build_cache_once)."""
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
-    if is_valid_cache(cache_dir, fingerprint):
-        return FrameCache(cache_dir)
-    try:
-        cache_dir.parent.mkdir(parents=True, exist_ok=True)
-        lock = open(cache_dir.parent / f".{cache_dir.name}.lock", "w")
-    except OSError as e:
-        raise OSError(
-            f"cannot create the CALVIN cache next to {cache_dir} ({e}); set cache_dir to a writable folder"
-        ) from e
-    with lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
-        if is_valid_cache(cache_dir, fingerprint):  # built by another process meanwhile
-            return FrameCache(cache_dir)
-        _remove_stale_temp_dirs(cache_dir)
-        tmp = cache_dir.parent / f".{cache_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        try:
-            _build(
-                tmp,
-                fingerprint,
-                np.asarray(frame_ids, dtype=np.int64),
-                path_of,
-                progress_every,
-                workers,
-                log,
-            )
-            if cache_dir.exists():  # stale or invalid: move it aside first (rename is atomic)
-                trash = cache_dir.parent / f".{cache_dir.name}.old-{uuid.uuid4().hex[:8]}"
-                os.rename(cache_dir, trash)
-                shutil.rmtree(trash, ignore_errors=True)
-            os.rename(tmp, cache_dir)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)  # no-op after a successful rename
-    return FrameCache(cache_dir)
+    ids = np.asarray(frame_ids, dtype=np.int64)
+    return FrameCache(build_cache_once(
+        cache_dir, fingerprint, lambda tmp: _build(tmp, ids, path_of, progress_every, workers, log)))
 
 
 def _remove_stale_temp_dirs(cache_dir: Path) -> None:
@@ -199,14 +208,13 @@ def _remove_stale_temp_dirs(cache_dir: Path) -> None:
 
 def _build(
     tmp: Path,
-    fingerprint: dict,
     frame_ids: np.ndarray,
     path_of: Callable[[int], Path],
     progress_every: int,
     workers: int,
     log: Callable[[str], None],
-) -> None:
-    tmp.mkdir(parents=True)
+) -> dict[str, list[int]]:
+    """Convert the frames into one memory map per key; returns the arrays' shapes."""
     n = len(frame_ids)
     first = load_frame(path_of(int(frame_ids[0])), CACHE_KEYS)
     shapes = {k: list(v.shape) for k, v in first.items()}
@@ -242,7 +250,4 @@ def _build(
         m.flush()
     del maps
     np.save(tmp / "frame_ids.npy", frame_ids)
-    with open(tmp / FINGERPRINT_FILE, "w") as f:  # last: marks the build complete
-        json.dump({"source": fingerprint, "shapes": shapes}, f)
-        f.flush()
-        os.fsync(f.fileno())
+    return {"frame_ids": [n], **{k: [n, *shape] for k, shape in shapes.items()}}

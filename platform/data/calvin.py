@@ -23,18 +23,23 @@ run past the annotation up to the segment end, as in the authors' loader.
 from __future__ import annotations
 
 import copy
-import os
-import re
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
+
+from platform.config.calvin import CalvinDataConfig
 
 from . import keys as K
 from .cache import CalvinFormatError, FrameCache, load_frame, make_fingerprint, open_or_build_cache
-from .goal_sampling import GOAL_OFFSET_MODES, goal_frames, goal_offsets
+from .calvin_format import (
+    load_lang_file,
+    load_scene_info,
+    load_segments,
+    naming_pattern,
+    parse_statistics,
+)
+from .goal_sampling import goal_frames, goal_offsets
 from .windows import WindowIndex
 
 __all__ = ["CalvinDataConfig", "CalvinDataset", "CalvinFormatError", "parse_statistics"]
@@ -42,49 +47,6 @@ __all__ = ["CalvinDataConfig", "CalvinDataset", "CalvinFormatError", "parse_stat
 # scene_obs block slots [6:12], [12:18], [18:24] follow each scene YAML's object order (calvin.md
 # 1.2): A lists pink, blue, red and C lists blue, red, pink. Source slot of red, blue, pink:
 _BLOCK_ORDER = {"calvin_scene_A": (2, 1, 0), "calvin_scene_C": (1, 0, 2)}
-
-
-@dataclass
-class CalvinDataConfig:
-    """Where a CALVIN-format split lives and how windows are cut from it."""
-
-    path: str = ""  # split root that contains `training/` and `validation/`
-    split: str = "training"  # sub-folder of `path` to read
-    action_chunk: int = 10  # T, actions per window (paper: 10)
-    foresight: int = 3  # v, frames ahead of t for the MGF target (paper: 3)
-    goal_p: float = 0.1  # geometric p of the goal offset (paper: 0.1)
-    goal_min: int = 20  # goal offset bounds j in [goal_min, goal_max] (paper: [20, 50])
-    goal_max: int = 50
-    goal_offset_mode: str = "paper"  # "paper": j from t; "authors": T + 1 + geometric, 31-60
-    lang_folder: str = "lang_annotations"  # or e.g. "lang_clip_resnet50"; "" = no language
-    lang_required: bool = True  # False: a missing auto_lang_ann.npy means zero annotations
-    use_cache: bool = True  # read from the memory-mapped cache (False: one npz per frame)
-    cache_dir: str = ""  # "" = <path>/.cache_<split>
-    cache_progress_every: int = 10_000  # print conversion progress every N frames
-    cache_workers: int = 4  # reader threads for the one-time conversion
-
-    def __post_init__(self) -> None:
-        modes = GOAL_OFFSET_MODES
-        checks = (  # (field, condition, requirement); evaluated in order, first failure raises
-            ("path", lambda: isinstance(self.path, str), "must be a str"),
-            ("split", lambda: isinstance(self.split, str) and self.split, "must be a non-empty str"),
-            ("action_chunk", lambda: _is_int(self.action_chunk) and self.action_chunk >= 1, "must be an int >= 1"),
-            ("foresight", lambda: _is_int(self.foresight) and self.foresight >= 0, "must be an int >= 0"),
-            ("goal_p", lambda: _is_num(self.goal_p) and 0.0 < self.goal_p <= 1.0, "must be in (0, 1]"),
-            ("goal_min", lambda: _is_int(self.goal_min) and self.goal_min >= 1, "must be an int >= 1"),
-            ("goal_max", lambda: _is_int(self.goal_max) and self.goal_max >= self.goal_min, "must be an int >= goal_min"),
-            ("goal_offset_mode", lambda: self.goal_offset_mode in modes, f"must be one of {modes}"),
-            ("goal_max", lambda: self.goal_offset_mode != "authors" or self.goal_max > self.goal_min, "must exceed goal_min in 'authors' mode"),
-            ("lang_folder", lambda: isinstance(self.lang_folder, str), "must be a str"),
-            ("lang_required", lambda: isinstance(self.lang_required, bool), "must be a bool"),
-            ("use_cache", lambda: isinstance(self.use_cache, bool), "must be a bool"),
-            ("cache_dir", lambda: isinstance(self.cache_dir, str), "must be a str"),
-            ("cache_progress_every", lambda: _is_int(self.cache_progress_every) and self.cache_progress_every >= 1, "must be an int >= 1"),
-            ("cache_workers", lambda: _is_int(self.cache_workers) and self.cache_workers >= 1, "must be an int >= 1"),
-        )  # fmt: skip
-        for field, ok, why in checks:
-            if not ok():
-                raise ValueError(f"CalvinDataConfig.{field} {why}, got {getattr(self, field)!r}")
 
 
 class CalvinDataset(WindowIndex):
@@ -103,12 +65,12 @@ class CalvinDataset(WindowIndex):
         self.split_dir = Path(cfg.path) / cfg.split
         if not self.split_dir.is_dir():
             raise FileNotFoundError(f"CALVIN split folder not found: {self.split_dir}")
-        self.segments = _load_segments(self.split_dir / "ep_start_end_ids.npy")
+        self.segments = load_segments(self.split_dir / "ep_start_end_ids.npy")
         self._starts, self._ends = self.segments[:, 0], self.segments[:, 1]
         self.frame_ids = np.concatenate(
             [np.arange(s, e + 1, dtype=np.int64) for s, e in self.segments]
         )
-        self._prefix, self._digits = _naming_pattern(self.split_dir)
+        self._prefix, self._digits = naming_pattern(self.split_dir)
         for fid in (self.frame_ids[0], self.frame_ids[-1]):
             if not self.frame_path(int(fid)).is_file():
                 raise FileNotFoundError(f"CALVIN frame file not found: {self.frame_path(int(fid))}")
@@ -121,7 +83,7 @@ class CalvinDataset(WindowIndex):
         info_path = self.split_dir / "scene_info.npy"
         if not info_path.is_file():
             info_path = Path(cfg.path) / "training" / "scene_info.npy"
-        self.scene_info = _load_scene_info(info_path)
+        self.scene_info = load_scene_info(info_path)
         self._stats = parse_statistics(self.split_dir / "statistics.yaml")
         self._cache: FrameCache | None = None
         if cfg.use_cache:
@@ -268,7 +230,7 @@ class CalvinDataset(WindowIndex):
     def lang_embeddings(self) -> np.ndarray:
         """(N_lang, 1, D) `language.emb` of the usable annotations (loaded on demand); D is the
         lang_folder's model (384 for lang_annotations' MiniLM-L6, 512 for lang_clip_ViTB32)."""
-        ann = _load_lang_file(self._lang_path)
+        ann = load_lang_file(self._lang_path)
         if "emb" not in ann["language"]:
             raise CalvinFormatError(f"{self._lang_path}: missing key 'language.emb'")
         emb = np.asarray(ann["language"]["emb"])
@@ -319,7 +281,7 @@ class CalvinDataset(WindowIndex):
                 raise FileNotFoundError(
                     f"CALVIN language folder not found: {self._lang_path.parent} (lang_folder="
                     f"{self.cfg.lang_folder!r}; this split has {found or 'none'})")
-            ann = _load_lang_file(self._lang_path)
+            ann = load_lang_file(self._lang_path)
             texts, tasks, indx = (
                 ann["language"]["ann"],
                 ann["language"]["task"],
@@ -360,100 +322,3 @@ class CalvinDataset(WindowIndex):
             f"CalvinDataset({self.split_dir}, frames={len(self.frame_ids)}, segments={len(self.segments)}, "
             f"len_vis={self.len_vis}, len_lang={self.len_lang}, cache={self._cache is not None})"
         )
-
-
-# ---- file parsers ------------------------------------------------------------------------
-def parse_statistics(path: Path) -> dict:
-    """statistics.yaml -> plain lists; accepts act_*_bound and action_*_bound spellings."""
-    if not path.is_file():
-        raise FileNotFoundError(f"CALVIN statistics file not found: {path}")
-    with open(path) as f:
-        data = yaml.safe_load(f) or {}
-    if not isinstance(data, dict):
-        raise CalvinFormatError(f"{path}: expected a mapping at top level")
-    out: dict = {}
-    for key in ("robot_obs", "scene_obs"):
-        if key not in data:
-            if key == "robot_obs":
-                raise CalvinFormatError(f"{path}: missing key 'robot_obs'")
-            continue
-        entries = data[key] if isinstance(data[key], list) else [data[key]]
-        norm = next(
-            (e for e in entries if isinstance(e, dict) and "mean" in e and "std" in e), None
-        )
-        if norm is None:
-            raise CalvinFormatError(f"{path}: key {key!r} has no entry with 'mean' and 'std'")
-        out[key] = {
-            "mean": [float(x) for x in norm["mean"]],
-            "std": [float(x) for x in norm["std"]],
-        }
-    for lo, hi in (("act_min_bound", "act_max_bound"), ("action_min_bound", "action_max_bound")):
-        if lo in data and hi in data:
-            out["act_min_bound"] = [float(x) for x in data[lo]]
-            out["act_max_bound"] = [float(x) for x in data[hi]]
-            break
-    else:
-        raise CalvinFormatError(
-            f"{path}: missing keys 'act_min_bound'/'act_max_bound' (or 'action_min_bound'/'action_max_bound')"
-        )
-    return out
-
-
-def _load_segments(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise FileNotFoundError(f"CALVIN segment file not found: {path}")
-    segs = np.asarray(np.load(path), dtype=np.int64).reshape(-1, 2)
-    if len(segs) == 0:
-        raise CalvinFormatError(f"{path}: no segments")
-    segs = segs[np.argsort(segs[:, 0], kind="stable")]
-    if np.any(segs[:, 1] < segs[:, 0]) or np.any(segs[1:, 0] <= segs[:-1, 1]):
-        raise CalvinFormatError(
-            f"{path}: segments must be inclusive [start, end] and must not overlap"
-        )
-    return segs
-
-
-def _naming_pattern(split_dir: Path) -> tuple[str, int]:
-    """(prefix, n_digits) of the per-frame files, from the first `<prefix><digits>.npz` seen."""
-    pattern = re.compile(r"^(\D*)(\d+)\.npz$")
-    with os.scandir(split_dir) as it:
-        for entry in it:
-            m = pattern.match(entry.name)
-            if m:
-                return m.group(1), len(m.group(2))
-    raise FileNotFoundError(f"no per-frame files like episode_0000000.npz in {split_dir}")
-
-
-def _load_lang_file(path: Path) -> dict:
-    if not path.is_file():
-        raise FileNotFoundError(f"CALVIN language annotation file not found: {path}")
-    ann = np.load(path, allow_pickle=True)
-    ann = (
-        ann.item()
-        if isinstance(ann, np.ndarray) and ann.dtype == object and ann.shape == ()
-        else ann
-    )
-    if not isinstance(ann, dict):
-        raise CalvinFormatError(f"{path}: expected a pickled dict")
-    for outer, inner in (("language", "ann"), ("language", "task"), ("info", "indx")):
-        if outer not in ann or inner not in ann[outer]:
-            raise CalvinFormatError(f"{path}: missing key '{outer}.{inner}'")
-    return ann
-
-
-def _load_scene_info(path: Path) -> dict[str, tuple[int, int]]:
-    if not path.is_file():
-        return {}  # optional (validation folders of the official splits lack it)
-    info = np.load(path, allow_pickle=True)
-    info = info.item() if isinstance(info, np.ndarray) and info.shape == () else info
-    if not isinstance(info, dict):
-        raise CalvinFormatError(f"{path}: expected a pickled dict {{scene: [first, last]}}")
-    return {str(k): (int(v[0]), int(v[1])) for k, v in info.items()}
-
-
-def _is_int(x: object) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
-
-
-def _is_num(x: object) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-GOAL_OFFSET_MODES = ("paper", "authors")
+from platform.config.calvin import GOAL_OFFSET_MODES
 
 
 def sample_goal_offset(

@@ -33,66 +33,25 @@ import hashlib
 import json
 import math
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from platform.config.libero import LiberoDataConfig
+
 from . import keys as K
-from .goal_sampling import GOAL_OFFSET_MODES, goal_frames, goal_offsets
+from .cache import build_cache_once
+from .goal_sampling import goal_frames, goal_offsets
 from .windows import WindowIndex
 
 __all__ = ["LiberoDataConfig", "LiberoDataset", "LiberoFormatError", "language_from_bddl",
            "sparse_label_split"]
 
-GOAL_MODES = ("final", "geometric")
 _DEMO = re.compile(r"^demo_(\d+)$")
 
 
 class LiberoFormatError(ValueError):
     """A LIBERO HDF5 file that does not have the official layout (names the file and key)."""
-
-
-@dataclass
-class LiberoDataConfig:
-    """Where LIBERO demonstration files live and how windows and labels are drawn from them."""
-
-    path: str = ""  # a folder of <task>_demo.hdf5 files (searched recursively) or one file
-    suite: str = ""  # the suite the files belong to (evaluation default), e.g. libero_object
-    pattern: str = "*.hdf5"  # file glob below `path`
-    lang_fraction: float = 0.02  # paper: 1 of 50 demos per task labelled; pretraining study 0.1
-    split_seed: int = 0  # which demos keep their label (a permutation per task)
-    num_demos: int = 0  # 0: all; n: the first n demos of each task (pretraining study: 5 / 20)
-    action_free: bool = False  # read no actions; train MGF + CLA only
-    goal_mode: str = "final"  # "final": the demo's last frame (paper); "geometric": CALVIN's
-    goal_p: float = 0.1  # only for goal_mode "geometric"
-    goal_min: int = 20
-    goal_max: int = 50
-    goal_offset_mode: str = "paper"
-    static_key: str = "agentview_rgb"
-    gripper_key: str = "eye_in_hand_rgb"
-    flip_images: bool = True  # official files store images upside down
-    action_chunk: int = 10  # T (filled from the model by platform.config.finalize)
-    foresight: int = 3  # v (filled from the model)
-    use_cache: bool = True  # memory-mapped .npy cache beside the files (False: load into RAM)
-    cache_dir: str = ""  # "" = <path>/.cache_libero (or beside a single file)
-
-    def __post_init__(self) -> None:
-        checks = (
-            ("path", isinstance(self.path, str), "must be a str"),
-            ("lang_fraction", 0.0 <= self.lang_fraction <= 1.0, "must be in [0, 1]"),
-            ("num_demos", self.num_demos >= 0, "must be >= 0"),
-            ("goal_mode", self.goal_mode in GOAL_MODES, f"must be one of {GOAL_MODES}"),
-            ("goal_offset_mode", self.goal_offset_mode in GOAL_OFFSET_MODES,
-             f"must be one of {GOAL_OFFSET_MODES}"),
-            ("goal_p", 0.0 < self.goal_p <= 1.0, "must be in (0, 1]"),
-            ("goal_max", 1 <= self.goal_min <= self.goal_max, "must be >= goal_min >= 1"),
-            ("action_chunk", self.action_chunk >= 1, "must be >= 1"),
-            ("foresight", self.foresight >= 0, "must be >= 0"),
-        )
-        for name, ok, why in checks:
-            if not ok:
-                raise ValueError(f"LiberoDataConfig.{name} {why}, got {getattr(self, name)!r}")
 
 
 def language_from_bddl(text: str) -> str:
@@ -258,12 +217,12 @@ class LiberoDataset(WindowIndex):
         self._stats = self._compute_stats()
 
     # ---- storage -----------------------------------------------------------------------------
-    def _fingerprint(self) -> str:
+    def _fingerprint(self) -> dict:
+        """What the cache is built from: the files (path, size, mtime) and the reading options."""
         c = self.cfg
-        key = {"files": [(str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in self.files],
-               "num_demos": c.num_demos, "action_free": c.action_free, "flip": c.flip_images,
-               "keys": [c.static_key, c.gripper_key], "version": 1}
-        return hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
+        return {"files": [[str(p), p.stat().st_size, p.stat().st_mtime_ns] for p in self.files],
+                "num_demos": c.num_demos, "action_free": c.action_free, "flip": c.flip_images,
+                "keys": [c.static_key, c.gripper_key], "version": 2}
 
     def _load(self, handles: list) -> dict[str, np.ndarray]:
         """All frames concatenated: from the memmap cache (built once) or into RAM."""
@@ -274,11 +233,10 @@ class LiberoDataset(WindowIndex):
             return {k: np.concatenate([x[k] for x in parts]) for k in parts[0]}
         root = Path(cfg.path)
         base = Path(cfg.cache_dir) if cfg.cache_dir else (root if root.is_dir() else root.parent) / ".cache_libero"
-        cache = base / self._fingerprint()
-        if not (cache / "DONE").is_file():
-            self._build_cache(cache, handles)
-        self._cache_path = cache
-        return _open_cache(cache)
+        fingerprint = self._fingerprint()
+        name = hashlib.sha1(json.dumps(fingerprint, sort_keys=True).encode()).hexdigest()[:12]
+        self._cache_path = build_cache_once(base / name, fingerprint, lambda tmp: self._write_cache(tmp, handles))
+        return _open_cache(self._cache_path)
 
     def __getstate__(self) -> dict:
         """Pickle without the memory maps (DataLoader workers reopen them)."""
@@ -292,41 +250,30 @@ class LiberoDataset(WindowIndex):
         if self._arrays is None:
             self._arrays = _open_cache(self._cache_path)
 
-    def _build_cache(self, cache: Path, handles: list) -> None:
-        """Write the concatenated arrays as .npy files in a temp dir, then rename it."""
-        import shutil
-        import tempfile
-
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=cache.parent, prefix=f".tmp_{cache.name}_"))
-        try:
-            total = int(self.demo_len.sum())
-            out = None
-            row = 0
-            for p, demos in handles:
-                for d in demos:
-                    arr = _demo_arrays(d, p, self.cfg)
-                    if out is None:
-                        out = {k: np.lib.format.open_memmap(tmp / f"{k}.npy", mode="w+", dtype=v.dtype,
-                                                            shape=(total, *v.shape[1:]))
-                               for k, v in arr.items()}
-                    n = len(arr["actions"])
-                    for k, v in arr.items():
-                        if v.shape[1:] != out[k].shape[1:]:
-                            raise LiberoFormatError(f"{p}: {d.name}: {k} frames are {v.shape[1:]}, "
-                                                    f"other demos {out[k].shape[1:]}")
-                        out[k][row : row + n] = v
-                    row += n
-            for v in out.values():
-                v.flush()
-            del out
-            (tmp / "DONE").write_text("ok\n")
-            if cache.exists():
-                shutil.rmtree(cache)
-            tmp.rename(cache)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+    def _write_cache(self, tmp: Path, handles: list) -> dict[str, list[int]]:
+        """Write the concatenated arrays as .npy memory maps into `tmp`; returns their shapes."""
+        total = int(self.demo_len.sum())
+        out = None
+        row = 0
+        for p, demos in handles:
+            for d in demos:
+                arr = _demo_arrays(d, p, self.cfg)
+                if out is None:
+                    out = {k: np.lib.format.open_memmap(tmp / f"{k}.npy", mode="w+", dtype=v.dtype,
+                                                        shape=(total, *v.shape[1:]))
+                           for k, v in arr.items()}
+                n = len(arr["actions"])
+                for k, v in arr.items():
+                    if v.shape[1:] != out[k].shape[1:]:
+                        raise LiberoFormatError(f"{p}: {d.name}: {k} frames are {v.shape[1:]}, "
+                                                f"other demos {out[k].shape[1:]}")
+                    out[k][row : row + n] = v
+                row += n
+        shapes = {k: list(v.shape) for k, v in out.items()}
+        for v in out.values():
+            v.flush()
+        del out
+        return shapes
 
     def _compute_stats(self) -> dict:
         robot = np.asarray(self._arrays["robot_obs"], dtype=np.float64)

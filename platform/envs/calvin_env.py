@@ -20,8 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from platform.calvin.sequences import initial_condition_seed
+from platform.config.calvin import CalvinEnvConfig
 from platform.envs.base import EnvAdapter
-from platform.eval.calvin_sequences import initial_condition_seed
 
 # evaluation/utils.py: get_env_state_for_initial_condition (calvin.md 2.3)
 NEUTRAL_ROBOT_OBS = np.array(
@@ -32,23 +33,6 @@ BLOCK_SLIDER_RIGHT = np.array([7.03416330e-02, 9.24044687e-02, 4.60990009e-01])
 BLOCK_TABLE = (np.array([5.00000896e-02, -1.20000177e-01, 4.59990009e-01]),
                np.array([2.29995412e-01, -1.19995140e-01, 4.59990010e-01]))
 BLOCK_YAW_RANGE = (np.pi / 2 - np.pi / 8, np.pi / 2 + np.pi / 8)
-
-
-@dataclass
-class CalvinEnvConfig:
-    """How to build the official calvin_env for evaluation (eval.calvin_env.*)."""
-
-    root: str = ""  # calvin_env checkout (has conf/); "" = the one `import calvin_env` finds
-    scene: str = "calvin_scene_D"  # CALVIN evaluates every split on env D
-    use_egl: bool = False  # True: EGL rendering (GPU); False: CPU TinyRenderer (~10 steps/s)
-    # validation sentences: new_playtable_validation.yaml (calvin repo, conf/annotations) or a
-    # split's validation/lang_annotations/embeddings.npy; "" = that file of data.calvin.path
-    # when training on CALVIN data, else the play table's VAL_INSTRUCTIONS (not all CALVIN's)
-    annotations: str = ""
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.scene, str) or not self.scene.startswith("calvin_scene_"):
-            raise ValueError(f"scene must be a calvin_env scene like 'calvin_scene_D', got {self.scene!r}")
 
 
 def calvin_reset_state(symbolic: dict, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:

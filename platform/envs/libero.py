@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import importlib.util
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from platform.config.libero import RENDERERS, LiberoEnvConfig
 from platform.envs.base import EnvAdapter
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
@@ -36,32 +36,6 @@ MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "l
              "libero_90": 400}
 ROBOT_OBS_LAYOUT = (("ee_pos", 3), ("ee_ori", 3), ("gripper_states", 2), ("joint_states", 7))
 ROBOT_OBS_DIM = sum(n for _, n in ROBOT_OBS_LAYOUT)
-RENDERERS = ("egl", "osmesa")
-
-
-@dataclass
-class LiberoEnvConfig:
-    """How a LIBERO task env is built."""
-
-    image_size: int = 128  # both cameras, square (LIBERO's datasets: 128 x 128)
-    render: bool = True  # False: no camera observations (20-35 steps/s instead of 1.5-5)
-    renderer: str = "egl"  # MUJOCO_GL: egl or osmesa (both Mesa llvmpipe on a CPU machine)
-    # anti-aliasing off and a 1024 shadow map: ~30 % faster rendering, mean pixel difference
-    # 2.3/255 against LIBERO's defaults (libero.md); default off so images match the datasets
-    fast_render: bool = False
-    settle_steps: int = 5  # zero actions after setting an initial state (LIBERO's evaluation)
-    control_freq: int = 20
-    horizon: int = 10_000  # robosuite's own episode cap; protocols apply the suite's limit
-    config_dir: str = ""  # where LIBERO's config.yaml is written; "" = $LIBERO_CONFIG_PATH or
-    #                       ~/.cache/mdt_platform/libero
-
-    def __post_init__(self) -> None:
-        if self.image_size < 8:
-            raise ValueError(f"LiberoEnvConfig.image_size must be >= 8, got {self.image_size}")
-        if self.renderer not in RENDERERS:
-            raise ValueError(f"LiberoEnvConfig.renderer must be one of {RENDERERS}, got {self.renderer!r}")
-        if self.settle_steps < 0:
-            raise ValueError(f"LiberoEnvConfig.settle_steps must be >= 0, got {self.settle_steps}")
 
 
 def canonical_suite(suite: str) -> str:

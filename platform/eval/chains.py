@@ -1,7 +1,7 @@
 """Instruction chains for the CALVIN protocol: CALVIN's official sequences or play-table ones.
 
 Two generators, chosen by `eval.sequences`:
-- "official": CALVIN's own `get_sequences` (platform/eval/calvin_sequences.py; calvin.md 2.2),
+- "official": CALVIN's own `get_sequences` (platform/calvin/sequences.py; calvin.md 2.2),
   the same 1000 (initial state, 5 tasks) pairs every CALVIN paper reports on. Each chain's scene
   seed is CALVIN's FNV-1 hash of its initial state (calvin.md 2.3), so a simulator that places
   blocks from the seed reproduces CALVIN's initial scenes.
@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from platform.eval import calvin_sequences as CS
+from platform.calvin import rules as R
+from platform.calvin import sequences as CS
 
 SEQUENCE_MODES = ("official", "playtable")
 
@@ -41,9 +42,9 @@ def generate_chains(num_chains: int, chain_length: int, seed: int,
     from platform.envs.playtable import tasks as T
 
     if task_set == "articulated":
-        initial_states = T.articulated_initial_states()
+        initial_states = R.articulated_states()
     else:
-        initial_states = T.all_initial_states()
+        initial_states = R.initial_states()
     task_names = T.task_set(task_set)
     chains = []
     for i in range(num_chains):
@@ -55,14 +56,14 @@ def generate_chains(num_chains: int, chain_length: int, seed: int,
             # CALVIN's feasibility rule: exactly one symbolic rule of the task matches
             options = [
                 t for t in task_names
-                if len(T.matching_rules(t, state)) == 1
+                if len(R.matching_rules(state, t)) == 1
                 and (not seq or T.TASK_SPECS[t].category != T.TASK_SPECS[seq[-1]].category)
             ]
             if not options:
                 raise RuntimeError(f"chain {i}: no applicable task after {seq} from {start}")
             task = options[rng.integers(len(options))]
             seq.append(task)
-            state = T.apply_task(task, state)
+            state = R.apply_task(state, task)
         chains.append(Chain(i, start, tuple(seq), int(rng.integers(2**31 - 1))))
     return chains
 

@@ -15,38 +15,13 @@ reduction order in batched matmuls).
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from platform.envs.libero import LiberoEnvConfig
+from platform.config.libero import LiberoEnvConfig, LiberoEvalConfig
+from platform.eval.scheduler import ActFn, Call, run_rollouts
 from platform.eval.workers import WorkerPool
-
-# act_fn(obs: dict of stacked arrays (n, ...), instructions: list[str], noise (n, T, A)) -> (n, T, A)
-ActFn = Callable[[dict, list[str], np.ndarray], np.ndarray]
-
-
-@dataclass
-class LiberoEvalConfig:
-    """LIBERO evaluation settings (eval.libero in an experiment config)."""
-
-    suite: str = ""  # "" = data.libero.suite
-    task_ids: tuple[int, ...] = ()  # () = every task of the suite
-    rollouts_per_task: int = 20  # paper, Sec. LIBERO: "20 rollouts each"
-    max_steps: int = 0  # 0 = the suite's limit (platform.envs.libero.MAX_STEPS)
-    env: LiberoEnvConfig = field(default_factory=LiberoEnvConfig)
-
-    def __post_init__(self) -> None:
-        if isinstance(self.env, dict):
-            self.env = LiberoEnvConfig(**self.env)
-        if self.rollouts_per_task < 1:
-            raise ValueError(f"rollouts_per_task must be >= 1, got {self.rollouts_per_task}")
-        if self.max_steps < 0:
-            raise ValueError(f"max_steps must be >= 0, got {self.max_steps}")
-        if any(t < 0 for t in self.task_ids):
-            raise ValueError(f"task_ids must be >= 0, got {self.task_ids}")
 
 
 @dataclass(frozen=True)
@@ -109,95 +84,70 @@ def make_episodes(task_ids: list[int], rollouts: int, num_init_states: int = 50)
 
 
 @dataclass
-class _Slot:
+class EpisodeState:
+    """Driver-side progress of one episode."""
+
     episode: Episode
-    rng: np.random.Generator
+    max_steps: int
     instruction: str = ""
-    obs: dict | None = None
     steps: int = 0
+    success: bool = False
+    final_robot_obs: list[float] = field(default_factory=list)
+
+
+@dataclass
+class EpisodeRollouts:
+    """The LIBERO episode protocol as the rollout scheduler drives it."""
+
+    max_steps: int
+    seed: int
+    noun: str = "episodes"
+
+    def begin(self, ep: Episode) -> tuple[EpisodeState, list[Call]]:
+        """Reset the worker's env (rebuilt if the task changes) to the fixed initial state."""
+        return (EpisodeState(ep, self.max_steps),
+                [("start_episode", (ep.task_id, ep.init_index, self.seed * 100_003 + ep.index))])
+
+    def started(self, state: EpisodeState, result: tuple[dict, str]) -> dict:
+        """start_episode returns the observation and the task's instruction."""
+        obs, state.instruction = result
+        return obs
+
+    def instruction(self, state: EpisodeState) -> str:
+        """The task's language instruction."""
+        return state.instruction
+
+    def chunk_steps(self, state: EpisodeState, execute_steps: int) -> int:
+        """The chunk runs until the suite's step limit."""
+        return min(state.max_steps - state.steps, execute_steps)
+
+    def advance(self, state: EpisodeState, obs: dict, success: bool, steps: int) -> list[Call] | None:
+        """An episode ends at its first success or at the step limit."""
+        state.steps += steps
+        state.success = success
+        state.final_robot_obs = [float(x) for x in obs["robot_obs"]]
+        return [] if success or state.steps >= state.max_steps else None
+
+    def noise_rng(self, ep: Episode) -> np.random.Generator:
+        """Noise seeded by (seed, task, rollout): independent of the worker that runs it."""
+        return np.random.default_rng([self.seed, ep.task_id, ep.rollout, 23])
+
+    def prefers(self, ep: Episode, last: Episode | None) -> bool:
+        """A worker keeps its env: it takes an episode of the task it last ran first."""
+        return last is not None and ep.task_id == last.task_id
 
 
 def run_episodes(episodes: list[Episode], pool: WorkerPool, act_fn: ActFn,
                  chunk_shape: tuple[int, int], max_steps: int, execute_steps: int, seed: int,
                  task_names: dict[int, str] | None = None, progress: bool = True) -> dict:
     """Run every episode on the pool with batched inference; return metrics and details."""
-    t0 = time.time()
-    queue = list(episodes)
-    slots: dict[int, _Slot] = {}
-    results: dict[int, dict] = {}
-    env_steps = 0
-    worker_task: dict[int, int] = {}
-
-    def next_for(w: int) -> Episode | None:
-        """Prefer an episode of the task whose env the worker already holds."""
-        for i, ep in enumerate(queue):
-            if ep.task_id == worker_task.get(w):
-                return queue.pop(i)
-        return queue.pop(0) if queue else None
-
-    def assign(idle: list[int]) -> None:
-        starts = []
-        for w in idle:
-            ep = next_for(w)
-            if ep is not None:
-                slots[w] = _Slot(ep, np.random.default_rng([seed, ep.task_id, ep.rollout, 23]))
-                starts.append(w)
-        if not starts:
-            return
-        out, failed = pool.call([(w, "start_episode", (slots[w].episode.task_id,
-                                                       slots[w].episode.init_index,
-                                                       seed * 100_003 + slots[w].episode.index))
-                                 for w in starts])
-        for w, (obs, text) in out.items():
-            slots[w].obs, slots[w].instruction = obs, text
-            worker_task[w] = slots[w].episode.task_id
-        _requeue(failed)
-        if failed:
-            assign(failed)
-
-    def _requeue(failed: list[int]) -> None:
-        for w in failed:
-            worker_task.pop(w, None)
-            slot = slots.pop(w, None)
-            if slot is not None:
-                queue.insert(0, slot.episode)
-
-    assign(list(range(len(pool.workers))))
-    last_print = time.time()
-    while slots:
-        active = sorted(slots)
-        obs = {k: np.stack([slots[w].obs[k] for w in active]) for k in slots[active[0]].obs}
-        noise = np.stack([slots[w].rng.standard_normal(chunk_shape) for w in active]).astype(np.float32)
-        chunks = act_fn(obs, [slots[w].instruction for w in active], noise)
-        calls = [(w, "run_chunk", (chunks[row][:execute_steps],
-                                   min(max_steps - slots[w].steps, execute_steps)))
-                 for row, w in enumerate(active)]
-        out, failed = pool.call(calls)
-        _requeue(failed)
-        finished = []
-        for w, (o, success, steps) in out.items():
-            slot = slots[w]
-            slot.obs = o
-            slot.steps += steps
-            env_steps += steps
-            if success or slot.steps >= max_steps:
-                ep = slot.episode
-                results[ep.index] = {"task_id": ep.task_id, "init_index": ep.init_index,
-                                     "rollout": ep.rollout, "success": bool(success),
-                                     "steps": slot.steps, "instruction": slot.instruction,
-                                     "final_robot_obs": [float(x) for x in o["robot_obs"]]}
-                finished.append(w)
-        for w in finished:
-            slots.pop(w)
-        idle = [w for w in range(len(pool.workers)) if w not in slots]
-        if idle and queue:
-            assign(idle)
-        if progress and time.time() - last_print > 15:
-            last_print = time.time()
-            print(f"[eval] {len(results)}/{len(episodes)} episodes done, {env_steps} env steps, "
-                  f"{time.time() - t0:.0f}s", flush=True)
-    details = [results[e.index] for e in episodes]
-    return summarize(details, env_steps, time.time() - t0, pool.restarts, task_names)
+    res = run_rollouts(episodes, pool, act_fn, chunk_shape, execute_steps,
+                       EpisodeRollouts(max_steps, seed), progress)
+    details = [{"task_id": st.episode.task_id, "init_index": st.episode.init_index,
+                "rollout": st.episode.rollout, "success": st.success, "steps": st.steps,
+                "instruction": st.instruction, "final_robot_obs": st.final_robot_obs}
+               for st in res.states]
+    return summarize(details, res.env_steps, res.wall_s, res.worker_restarts, task_names)
 
 
 def summarize(details: list[dict], env_steps: int, wall_s: float, restarts: int,

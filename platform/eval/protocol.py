@@ -19,33 +19,83 @@ reduction order in batched matmuls).
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from platform.eval.chains import Chain
+from platform.eval.scheduler import ActFn, Call, run_rollouts
 from platform.eval.workers import WorkerPool
-
-# act_fn(obs: dict of stacked arrays (n, ...), instructions: list[str], noise (n, T, A)) -> (n, T, A)
-ActFn = Callable[[dict, list[str], np.ndarray], np.ndarray]
 
 
 @dataclass
-class _Slot:
+class ChainState:
+    """Driver-side progress of one chain."""
+
     chain: Chain
-    noise_rng: np.random.Generator
+    max_steps_per_task: int
     position: int = 0
     steps_in_task: int = 0
-    obs: dict | None = None
     successes: int = 0
     task_log: list = field(default_factory=list)
-    fresh: bool = True  # the next prediction is the first of a new instruction
+
+    @property
+    def task(self) -> str:
+        """The task being attempted."""
+        return self.chain.tasks[self.position]
 
 
-def _noise_rng(seed: int, chain: Chain) -> np.random.Generator:
-    return np.random.default_rng([seed, chain.index, 17])
+@dataclass
+class ChainRollouts:
+    """The CALVIN chain protocol as the rollout scheduler drives it."""
+
+    instruction_for: Callable[[str], str]
+    max_steps_per_task: int
+    seed: int
+    noun: str = "chains"
+
+    def begin(self, chain: Chain) -> tuple[ChainState, list[Call]]:
+        """Reset the scene to the chain's initial state, then start its first task."""
+        return (ChainState(chain, self.max_steps_per_task),
+                [("start_chain", (chain.initial_state, chain.seed)), ("start_task", (chain.tasks[0],))])
+
+    def started(self, state: ChainState, obs: dict) -> dict:
+        """start_task returns the observation the instruction starts from."""
+        return obs
+
+    def instruction(self, state: ChainState) -> str:
+        """The sentence of the current task."""
+        return self.instruction_for(state.task)
+
+    def chunk_steps(self, state: ChainState, execute_steps: int) -> int:
+        """The chunk runs until the task's step budget is spent."""
+        return min(state.max_steps_per_task - state.steps_in_task, execute_steps)
+
+    def advance(self, state: ChainState, obs: dict, success: bool, steps: int) -> list[Call] | None:
+        """Success moves to the next task (or ends the chain); a spent budget ends the chain."""
+        state.steps_in_task += steps
+        if success:
+            state.task_log.append((state.task, True, state.steps_in_task))
+            state.successes += 1
+            state.position += 1
+            state.steps_in_task = 0
+            if state.position == len(state.chain.tasks):
+                return []
+            # CALVIN calls model.reset() here, which restarts the authors' chunk counter
+            return [("start_task", (state.task,))]
+        if state.steps_in_task >= state.max_steps_per_task:
+            state.task_log.append((state.task, False, state.steps_in_task))
+            return []
+        return None
+
+    def noise_rng(self, chain: Chain) -> np.random.Generator:
+        """Noise seeded by (seed, chain index): independent of the worker that runs it."""
+        return np.random.default_rng([self.seed, chain.index, 17])
+
+    def prefers(self, chain: Chain, last: Chain | None) -> bool:
+        """Chains need no particular worker."""
+        return False
 
 
 def run_chains(
@@ -60,107 +110,14 @@ def run_chains(
     progress: bool = True,
 ) -> dict:
     """Run every chain on the pool; return metrics (plain numbers) and per-chain details."""
-    t0 = time.time()
-    queue = list(chains)
-    slots: dict[int, _Slot] = {}
-    done: dict[int, _Slot] = {}
-    env_steps = 0
-    policy_resets = 0
-    n_workers = len(pool.workers)
-
-    def assign(idle: list[int]) -> None:
-        """Give idle workers the next chains and start their first task."""
-        starts = []
-        for w in idle:
-            if queue:
-                chain = queue.pop(0)
-                slots[w] = _Slot(chain, _noise_rng(seed, chain))
-                starts.append(w)
-        if not starts:
-            return
-        _, failed = pool.call([(w, "start_chain", (slots[w].chain.initial_state, slots[w].chain.seed))
-                               for w in starts])
-        _requeue(failed)
-        starts = [w for w in starts if w not in failed]
-        obs, failed = pool.call([(w, "start_task", (slots[w].chain.tasks[0],)) for w in starts])
-        _requeue(failed)
-        for w, o in obs.items():
-            slots[w].obs = o
-        if failed:
-            assign(failed)
-
-    def _requeue(failed: list[int]) -> None:
-        for w in failed:
-            slot = slots.pop(w, None)
-            if slot is not None:
-                queue.insert(0, slot.chain)
-
-    assign(list(range(n_workers)))
-    last_print = time.time()
-    while slots:
-        active = sorted(slots)
-        obs = {k: np.stack([slots[w].obs[k] for w in active]) for k in slots[active[0]].obs}
-        texts = [instruction_for(slots[w].chain.tasks[slots[w].position]) for w in active]
-        noise = np.stack([slots[w].noise_rng.standard_normal(chunk_shape) for w in active])
-        fresh = np.array([slots[w].fresh for w in active])
-        if fresh.any() and hasattr(act_fn, "reset"):
-            act_fn.reset(fresh)  # CALVIN: model.reset() at every new instruction
-            policy_resets += int(fresh.sum())
-        for w in active:
-            slots[w].fresh = False
-        chunks = act_fn(obs, texts, noise.astype(np.float32))
-        calls = []
-        for row, w in enumerate(active):
-            slot = slots[w]
-            left = max_steps_per_task - slot.steps_in_task
-            calls.append((w, "run_chunk", (chunks[row][:execute_steps], min(left, execute_steps))))
-        results, failed = pool.call(calls)
-        _requeue(failed)
-        finished, next_task = [], []
-        for w, (o, success, steps) in results.items():
-            slot = slots[w]
-            env_steps += steps
-            slot.obs = o
-            slot.steps_in_task += steps
-            task = slot.chain.tasks[slot.position]
-            if success:
-                slot.task_log.append((task, True, slot.steps_in_task))
-                slot.successes += 1
-                slot.position += 1
-                slot.steps_in_task = 0
-                slot.fresh = True
-                if slot.position == len(slot.chain.tasks):
-                    finished.append(w)
-                else:
-                    next_task.append(w)
-            elif slot.steps_in_task >= max_steps_per_task:
-                slot.task_log.append((task, False, slot.steps_in_task))
-                finished.append(w)
-        if next_task:
-            # A new instruction: drop the rest of the chunk and predict afresh (CALVIN calls
-            # model.reset() here, which restarts the authors' chunk counter).
-            obs_new, failed = pool.call(
-                [(w, "start_task", (slots[w].chain.tasks[slots[w].position],)) for w in next_task]
-            )
-            _requeue(failed)
-            for w, o in obs_new.items():
-                slots[w].obs = o
-        for w in finished:
-            slot = slots.pop(w)
-            done[slot.chain.index] = slot
-        idle = [w for w in range(n_workers) if w not in slots]
-        if idle and queue:
-            assign(idle)
-        if progress and time.time() - last_print > 15:
-            last_print = time.time()
-            print(f"[eval] {len(done)}/{len(chains)} chains done, {env_steps} env steps, "
-                  f"{time.time() - t0:.0f}s", flush=True)
-    out = summarize([done[c.index] for c in chains], env_steps, time.time() - t0, pool.restarts)
-    out["metrics"]["eval/policy_resets"] = policy_resets
+    rollouts = ChainRollouts(instruction_for, max_steps_per_task, seed)
+    res = run_rollouts(chains, pool, act_fn, chunk_shape, execute_steps, rollouts, progress)
+    out = summarize(res.states, res.env_steps, res.wall_s, res.worker_restarts)
+    out["metrics"]["eval/policy_resets"] = res.policy_resets
     return out
 
 
-def summarize(slots: list[_Slot], env_steps: int, wall_s: float, restarts: int) -> dict:
+def summarize(slots: list[ChainState], env_steps: int, wall_s: float, restarts: int) -> dict:
     """CALVIN metrics from finished chains."""
     n = len(slots)
     length = max((len(s.chain.tasks) for s in slots), default=0)

@@ -1,5 +1,5 @@
 """Built-in pybullet play table modelled on CALVIN (headless, DIRECT mode)."""
 
-from platform.envs.playtable.config import PlayTableConfig
+from platform.config.playtable import PlayTableConfig
 
 __all__ = ["PlayTableConfig"]

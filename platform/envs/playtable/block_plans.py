@@ -16,7 +16,7 @@ import numpy as np
 import pybullet as p
 
 from platform.envs.playtable import scene as S
-from platform.envs.playtable import tasks as T
+from platform.envs.playtable import states as T
 
 OPEN, CLOSE = 1.0, -1.0
 H = T.BLOCK_HALF

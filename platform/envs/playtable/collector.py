@@ -13,9 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from platform.calvin import rules as R
+from platform.config.playtable import PlayTableConfig
 from platform.data.calvin_writer import CalvinSplitWriter, StatsAccumulator, write_split_metadata
+from platform.envs.playtable import states as ST
 from platform.envs.playtable import tasks as T
-from platform.envs.playtable.config import PlayTableConfig
 from platform.envs.playtable.env import PlayTableEnv
 from platform.envs.playtable.expert import ScriptedExpert
 from platform.envs.playtable.language import TRAIN_INSTRUCTIONS
@@ -146,8 +148,8 @@ def collect_part(split_dir: Path, cfg: PlayTableConfig, seed: int, n_frames: int
                         do_step(_home_action(obs["robot_obs"], home, cfg, grip), noisy=True)
                 if writer.next_id >= end_id:
                     break
-                sym = T.symbolic_from_scene_obs(obs["scene_obs"], blocks=full_info)
-                options = [t for t in tasks if T.is_applicable(t, sym)
+                sym = ST.symbolic_from_scene_obs(obs["scene_obs"], blocks=full_info)
+                options = [t for t in tasks if R.is_applicable(sym, t)
                            and T.TASK_SPECS[t].category != last_cat]
                 if not options:  # e.g. a block fell off the desk: start a new episode
                     break

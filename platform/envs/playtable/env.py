@@ -7,9 +7,10 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
+from platform.config.playtable import PlayTableConfig
 from platform.envs.base import EnvAdapter
 from platform.envs.playtable import scene as S
-from platform.envs.playtable.config import PlayTableConfig
+from platform.envs.playtable import states as ST
 
 # CALVIN's neutral eval pose (calvin.md 1.2): arm joints and gripper; base at ROBOT_BASE_POS.
 NEUTRAL_ROBOT_OBS = np.array(
@@ -289,17 +290,15 @@ class PlayTableEnv(EnvAdapter):
               render: bool = True) -> dict:
         """Reset: seeded random scene with the robot at CALVIN's neutral pose, or an explicit state
         ({"robot_obs", "scene_obs"} or {"symbolic": {...}}); return the observation."""
-        from platform.envs.playtable import tasks as T
-
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         rng = self._rng
         robot_obs = NEUTRAL_ROBOT_OBS
         if state is None:
-            sym = T.random_symbolic_state(rng, self.cfg.task_set)
-            scene_obs = T.scene_obs_from_symbolic(sym, rng, jitter=True)
+            sym = ST.random_symbolic_state(rng, self.cfg.task_set)
+            scene_obs = ST.scene_obs_from_symbolic(sym, rng, jitter=True)
         elif "symbolic" in state:
-            scene_obs = T.scene_obs_from_symbolic(state["symbolic"], rng)
+            scene_obs = ST.scene_obs_from_symbolic(state["symbolic"], rng)
             robot_obs = state.get("robot_obs", NEUTRAL_ROBOT_OBS)
         else:
             scene_obs = np.asarray(state["scene_obs"])

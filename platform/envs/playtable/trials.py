@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from platform.calvin import rules as R
 from platform.envs.playtable import tasks as T
 from platform.envs.playtable.env import PlayTableEnv
 from platform.envs.playtable.expert import ScriptedExpert
@@ -27,22 +28,22 @@ class StartState:
 def start_states(task: str) -> list[StartState]:
     """Every start state (from CALVIN's 192 and their one-step variants) where task applies."""
     out = []
-    for s in T.all_initial_states():
+    for s in R.initial_states():
         table = [b for b in T.BLOCK_NAMES if s[b] == "table"]
-        if T.is_applicable(task, s):
+        if R.is_applicable(s, task):
             out.append(StartState(s))
         if task.startswith("lift_") and task.endswith("_drawer") and s["drawer"] == "open":
             for b in table:
                 v = {**s, b: "drawer"}
-                if T.is_applicable(task, v):
+                if R.is_applicable(v, task):
                     out.append(StartState(v))
         if task == "unstack_block" and len(table) == 2:
             for top, bottom in (table, table[::-1]):
                 out.append(StartState({**s, top: "stacked_top", bottom: "stacked_bottom"}))
         if task in ("place_in_slider", "place_in_drawer", "stack_block"):
             for b in table:
-                lifted = T.apply_task(f"lift_{b}_table", s)
-                if T.is_applicable(task, lifted) and len(T.matching_rules(task, lifted)) == 1:
+                lifted = R.apply_task(s, f"lift_{b}_table")
+                if R.is_applicable(lifted, task) and len(R.matching_rules(lifted, task)) == 1:
                     out.append(StartState(s, b))
     return out
 
@@ -80,10 +81,10 @@ def trial(env: PlayTableEnv, expert: ScriptedExpert, task: str, rng: np.random.G
 
 def run_official_chain(env: PlayTableEnv, expert: ScriptedExpert, index: int, seed: int = 0,
                        max_steps: int = 360) -> tuple[int, str | None, int]:
-    """The expert through CALVIN's official sequence `index` (calvin_sequences.py), stopping at
+    """The expert through CALVIN's official sequence `index` (platform/calvin/sequences.py), stopping at
     the first failure as the protocol does: (tasks done, failed task or None, env steps).
     The chain's randomness comes from (seed, index) alone."""
-    from platform.eval.calvin_sequences import get_sequences
+    from platform.calvin.sequences import get_sequences
 
     state, tasks = get_sequences(1000)[index]
     rng = np.random.default_rng([seed, index])

@@ -17,7 +17,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from platform.config import PROJECT_ROOT, ConfigError, resolve_path
+from platform.config import ConfigError
+from platform.paths import PROJECT_ROOT, resolve_path
+from platform.pipeline.spec import load_pipeline
 
 MARKER = "# mdt-pipeline:"
 
@@ -31,8 +33,6 @@ def parse_at(at: str) -> tuple[int, int]:
 
 
 def _pipeline_name(path: Path) -> str:
-    from platform.pipeline import load_pipeline
-
     return load_pipeline(path).name
 
 

@@ -16,9 +16,9 @@ import math
 from pathlib import Path
 from typing import Any
 
-from platform.config import ConfigError, read_yaml
+from platform.config import ConfigError, read_yaml, suggest
 
-PAPER_FILE = Path(__file__).resolve().parent / "paper_results.yaml"
+PAPER_FILE = Path(__file__).resolve().parent.parent / "paper_results.yaml"
 
 
 def load_paper_tables(path: Path = PAPER_FILE) -> dict[str, dict]:
@@ -45,8 +45,6 @@ def paper_row(ref: dict, tables: dict[str, dict] | None = None) -> dict:
     tables = tables if tables is not None else load_paper_tables()
     label = ref.get("table")
     if label not in tables:
-        from platform.config import suggest
-
         raise ConfigError(f"paper reference {ref!r}: unknown table{suggest(str(label), tables)}")
     where = ref.get("where") or {}
     rows = [r for r in tables[label]["rows"] if all(r.get(k) == v for k, v in where.items())]
@@ -125,9 +123,11 @@ def nights_of(runs: list, metric: str) -> dict[str, dict]:
     return nights
 
 
-def compare_stages(tracker, pipeline: str, run_id: str, stages: list[str], spec, params: dict) -> dict:
-    """Compare this pipeline run's stages against earlier nights and the paper."""
-    metrics = params.get("metrics") or {"eval/avg_len": "max"}
+def compare_stages(tracker, pipeline: str, run_id: str, stages: list[str], spec, params: dict,
+                   default_metrics: dict[str, str]) -> dict:
+    """Compare this pipeline run's stages against earlier nights and the paper; the metrics are
+    the stage's `metrics` ({name: max|min}), else `default_metrics` (the benchmark's primary)."""
+    metrics = params.get("metrics") or default_metrics
     history = int(params.get("history", 7))
     k, min_band = float(params.get("k", 2.0)), float(params.get("min_band", 0.0))
     tables = load_paper_tables()

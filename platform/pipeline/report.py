@@ -14,10 +14,14 @@ import html
 import time
 from pathlib import Path
 
-from platform.compare import load_paper_tables, mean_std, paper_column, paper_row, seed_runs
 from platform.files import atomic_write_text
-
-DEFAULT_METRICS = ["eval/avg_len", "eval/sr_1", "eval/sr_2", "eval/sr_3", "eval/sr_4", "eval/sr_5"]
+from platform.pipeline.compare import (
+    load_paper_tables,
+    mean_std,
+    paper_column,
+    paper_row,
+    seed_runs,
+)
 
 
 def _fmt(value, digits: int = 3) -> str:
@@ -159,10 +163,11 @@ font-size:13px;text-align:left}th{background:#eef}tr.bad td{background:#fdd}
 
 
 def write_report(tracker, spec, run_id: str, stages: list[str], compare: dict | None, out_dir: Path,
-                 params: dict) -> tuple[Path, Path]:
-    """Write `report.html`, `report.md` and their plots into `out_dir`; return both pages."""
+                 params: dict, default_metrics: list[str]) -> tuple[Path, Path]:
+    """Write `report.html`, `report.md` and their plots into `out_dir`; return both pages. The
+    columns are the stage's `metrics`, else `default_metrics` (the benchmark's table)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    metrics = params.get("metrics") or DEFAULT_METRICS
+    metrics = params.get("metrics") or default_metrics
     title = params.get("title") or f"Pipeline {spec.name}"
     run = tracker.client.get_run(run_id)
     when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(run.info.start_time / 1000))

@@ -1,4 +1,5 @@
-"""Configuration of the built-in pybullet play table (modelled on CALVIN's PlayTableSimEnv)."""
+"""Config sections of the built-in pybullet play table (modelled on CALVIN's PlayTableSimEnv):
+the simulator (`env`) and the play-data collection (`data.collect`). Config-only."""
 
 from __future__ import annotations
 
@@ -87,3 +88,33 @@ class PlayTableConfig:
         if bad:
             raise ValueError(f"PlayTableConfig: unknown field(s) {sorted(bad)}")
         return cls(**d)
+
+
+@dataclass
+class CollectConfig:
+    """Play-data collection on the built-in play table (skipped for real datasets)."""
+
+    frames_train: int = 6000  # total frames of play in `training/`
+    frames_val: int = 0  # frames in `validation/` (0: none)
+    parts: int = 2  # collection parts, run in parallel as Ray tasks
+    lang_fraction: float = 0.01  # labelled windows per frame; CALVIN has about 1 %
+    tasks_per_episode: int = 8  # tasks chained into one unsegmented episode
+    home_prob: float = 0.0  # chance of returning near the reset pose between tasks
+    action_noise: float = 0.0  # DART-style noise on executed expert actions (labels stay clean)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.frames_train < 100:
+            raise ValueError(f"frames_train must be >= 100, got {self.frames_train}")
+        if self.frames_val < 0:
+            raise ValueError(f"frames_val must be >= 0, got {self.frames_val}")
+        if self.parts < 1:
+            raise ValueError(f"parts must be >= 1, got {self.parts}")
+        if not 0.0 <= self.lang_fraction <= 1.0:
+            raise ValueError(f"lang_fraction must be in [0, 1], got {self.lang_fraction}")
+        if self.tasks_per_episode < 1:
+            raise ValueError(f"tasks_per_episode must be >= 1, got {self.tasks_per_episode}")
+        if not 0.0 <= self.home_prob <= 1.0:
+            raise ValueError(f"home_prob must be in [0, 1], got {self.home_prob}")
+        if not 0.0 <= self.action_noise <= 1.0:
+            raise ValueError(f"action_noise must be in [0, 1], got {self.action_noise}")

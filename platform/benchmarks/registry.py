@@ -1,0 +1,105 @@
+"""The registry itself, and the built-in benchmarks: one line each at the bottom."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from platform.benchmarks import calvin, calvin_env, libero, playtable
+from platform.benchmarks.base import Benchmark, Metrics
+from platform.config import ConfigError, DataConfig, EvalConfig, ExperimentConfig, suggest
+from platform.config.sections import register_section, unregister_section
+
+_REGISTRY: dict[str, Benchmark] = {}
+_SECTION_OWNERS = {"data": DataConfig, "eval": EvalConfig}
+
+
+def register(bench: Benchmark) -> Benchmark:
+    """Add a benchmark (and its config sections) to the registry; returns it."""
+    if bench.name in _REGISTRY and _REGISTRY[bench.name] is not bench:
+        raise ValueError(f"benchmark {bench.name!r} is already registered")
+    for dotted, cls in bench.sections.items():
+        owner, _, name = dotted.partition(".")
+        if owner not in _SECTION_OWNERS or not name or "." in name:
+            raise ValueError(f"benchmark {bench.name!r}: section {dotted!r} must be 'data.<name>' "
+                             f"or 'eval.<name>'")
+        register_section(_SECTION_OWNERS[owner], name, cls)
+    _REGISTRY[bench.name] = bench
+    return bench
+
+
+def unregister(name: str) -> None:
+    """Remove a benchmark registered at run time, and its config sections."""
+    bench = _REGISTRY.pop(name, None)
+    for dotted in bench.sections if bench is not None else ():
+        owner, _, section = dotted.partition(".")
+        unregister_section(_SECTION_OWNERS[owner], section)
+
+
+def names() -> list[str]:
+    """The registered benchmarks' names."""
+    return sorted(_REGISTRY)
+
+
+def get(name: str) -> Benchmark:
+    """The benchmark called `name`; ConfigError naming the registered ones otherwise."""
+    if name not in _REGISTRY:
+        raise ConfigError(f"config: unknown benchmark {name!r}{suggest(name, _REGISTRY)}")
+    return _REGISTRY[name]
+
+
+def data_benchmark(cfg: ExperimentConfig) -> Benchmark:
+    """The benchmark `data.benchmark` names; it must have training data."""
+    bench = get(cfg.data.benchmark)
+    if bench.dataset is None:
+        with_data = [n for n in names() if _REGISTRY[n].dataset is not None]
+        raise ConfigError(f"config: data.benchmark {bench.name!r} has no training data "
+                          f"(benchmarks with data: {', '.join(with_data)})")
+    return bench
+
+
+def eval_benchmark(cfg: ExperimentConfig) -> Benchmark:
+    """The benchmark whose protocol evaluates `cfg`: `eval.benchmark`, or with `auto` the one
+    the data benchmark names (itself by default)."""
+    name = cfg.eval.benchmark
+    if name == "auto":
+        data = data_benchmark(cfg)
+        name = data.evaluated_by or data.name
+    bench = get(name)
+    if bench.evaluate is None:
+        with_eval = [n for n in names() if _REGISTRY[n].evaluate is not None]
+        raise ConfigError(f"config: eval.benchmark {name!r} has no evaluation protocol "
+                          f"(benchmarks that evaluate: {', '.join(with_eval)})")
+    return bench
+
+
+def finalize(cfg: ExperimentConfig) -> ExperimentConfig:
+    """Fill the fields the data benchmark derives (reader chunk and foresight from the model,
+    dataset paths, ...); also checks that `eval.benchmark` names a protocol."""
+    bench = data_benchmark(cfg)
+    out = bench.finalize(cfg) if bench.finalize is not None else cfg
+    eval_benchmark(out)
+    return out
+
+
+def metrics(cfg: ExperimentConfig) -> Metrics:
+    """The metric names of the protocol that evaluates `cfg`."""
+    bench = eval_benchmark(cfg)
+    return bench.metrics(cfg) if bench.metrics is not None else Metrics("eval/score", ("eval/score",))
+
+
+def prepare(cfg: ExperimentConfig, parallel: bool = True) -> Path | None:
+    """Make sure the dataset `cfg` trains on exists (collect it if the benchmark can)."""
+    bench = data_benchmark(cfg)
+    return bench.prepare(cfg, parallel) if bench.prepare is not None else None
+
+
+def dataset(cfg: ExperimentConfig) -> Any:
+    """The reader of the training windows of `cfg` (the Sample contract)."""
+    return data_benchmark(cfg).dataset(cfg)
+
+
+register(playtable.BENCHMARK)  # built-in pybullet play table (collected here, CALVIN chains)
+register(calvin.BENCHMARK)  # a downloaded CALVIN split (evaluated on calvin_env)
+register(calvin_env.BENCHMARK)  # CALVIN chains on the official simulator
+register(libero.BENCHMARK)  # LIBERO HDF5 demonstrations and suites

@@ -1,0 +1,220 @@
+"""The experiment config: typed dataclasses <- YAML files <- `--set a.b=value` overrides. Strict.
+
+The model section is typed by the registered policy (`policy`) and starts from its preset
+(`model_preset`), so `model.mgf.mask_ratio` is checked by the model's own dataclass. The
+benchmark-specific sections come from config-only modules beside this one; which benchmark a
+run uses, and the fields derived from it, are the benchmark registry's business
+(`platform.benchmarks.finalize`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from platform.config.calvin import CalvinDataConfig, CalvinEnvConfig
+from platform.config.libero import LiberoDataConfig, LiberoEvalConfig
+from platform.config.loader import (
+    ConfigError,
+    Layer,
+    coerce,
+    config_layers,
+    merge,
+    suggest,
+    to_dict,
+)
+from platform.config.playtable import CollectConfig, PlayTableConfig
+from platform.config.sections import Extensible
+from platform.paths import PROJECT_ROOT
+
+
+@dataclass
+class DataConfig(Extensible):
+    """Where training windows come from."""
+
+    # a registered benchmark with training data: playtable (collected here), calvin (a
+    # downloaded split), libero (HDF5 demonstrations); see platform/benchmarks
+    benchmark: str = "playtable"
+    root: str = "data"  # where collected play-table datasets live (relative: to the repo)
+    calvin: CalvinDataConfig = field(default_factory=lambda: CalvinDataConfig(path=""))
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    libero: LiberoDataConfig = field(default_factory=LiberoDataConfig)  # benchmark: libero
+    ext: dict[str, Any] = field(default_factory=dict, repr=False)  # registered extra sections
+
+    def __post_init__(self) -> None:
+        self._fill_extensions()
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation (paper Tab. hyperparameters: AdamW, betas (0.9, 0.9), weight decay 0.05)."""
+
+    max_steps: int = 1000
+    batch_vis: int = 32  # play windows with image goals per step
+    batch_lang: int = 32  # language-labelled windows per step
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.9)
+    weight_decay: float = 0.05
+    warmup_steps: int = 50  # linear warm-up from lr * warmup_start_factor
+    warmup_start_factor: float = 0.1
+    final_lr_factor: float = 0.01  # cosine decay to lr * final_lr_factor at max_steps
+    ema_decay: float = 0.999  # upper bound of the EMA decay (authors' code)
+    ema_power: float = 2.0 / 3.0  # decay warm-up 1 - (1 + step)^-power (authors' code)
+    checkpoint_every: int = 250
+    log_every: int = 25
+    num_threads: int = 0  # torch threads; 0: leave torch's default
+    num_workers: int = 0  # DataLoader workers; sampling from memmaps is cheap
+    accelerator: str = "auto"
+    precision: str = "32-true"
+    grad_clip: float = 1.0
+    # start from another run's weights (a checkpoint, checkpoints/ or run dir), e.g. a
+    # pretraining stage; optimiser and step start fresh. init_weights: "ema" or "weights"
+    init_from: str = ""
+    init_weights: str = "ema"
+
+    def __post_init__(self) -> None:
+        if self.init_weights not in ("ema", "weights"):
+            raise ValueError(f"init_weights must be 'ema' or 'weights', got {self.init_weights!r}")
+        for name in ("max_steps", "batch_vis", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.batch_lang < 0:
+            raise ValueError(f"batch_lang must be >= 0, got {self.batch_lang}")
+        if not 0.0 < self.lr < 1.0:
+            raise ValueError(f"lr must be in (0, 1), got {self.lr}")
+        if not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"betas must be in [0, 1), got {self.betas}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+
+
+@dataclass
+class EvalConfig(Extensible):
+    """Evaluation: CALVIN chains (play table or the official calvin_env) and LIBERO suites."""
+
+    num_chains: int = 20
+    chain_length: int = 5
+    max_steps_per_task: int = 360  # CALVIN's EP_LEN
+    execute_steps: int = 10  # actions of each predicted chunk run open-loop (authors' code)
+    num_workers: int = 2  # Ray actors, one environment each
+    worker_cpus: float = 0.0  # CPUs each actor reserves; 0 lets actors share a trial's cores
+    instructions: str = "val"  # val: CALVIN's held-out sentence per task; train: a training one
+    seed: int = 0
+    max_worker_restarts: int = 3  # a crashed actor is replaced and its chain rerun
+    libero: LiberoEvalConfig = field(default_factory=LiberoEvalConfig)  # benchmark: libero
+    # the registered benchmark whose protocol evaluates the policy, e.g. calvin_env (CALVIN
+    # chains on the official simulator); auto: the one that data.benchmark names for it
+    benchmark: str = "auto"
+    # official: CALVIN's get_sequences (calvin.md 2.2); playtable: the play table's own chain
+    # generator (its task set); auto: official on calvin_env, playtable on the play table
+    sequences: str = "auto"
+    calvin_env: CalvinEnvConfig = field(default_factory=CalvinEnvConfig)  # benchmark: calvin_env
+    ext: dict[str, Any] = field(default_factory=dict, repr=False)  # registered extra sections
+
+    def __post_init__(self) -> None:
+        for name in ("num_chains", "chain_length", "max_steps_per_task", "execute_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_workers < 1:
+            raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
+        if self.instructions not in ("val", "train"):
+            raise ValueError(f"instructions must be 'val' or 'train', got {self.instructions!r}")
+        if self.sequences not in ("auto", "official", "playtable"):
+            raise ValueError(f"sequences must be 'auto', 'official' or 'playtable', got {self.sequences!r}")
+        self._fill_extensions()
+
+
+@dataclass
+class TrackingConfig:
+    """MLflow: a local SQLite store in the repo by default, or any tracking server URI."""
+
+    uri: str = ""  # empty: sqlite:///<repo>/mlflow.db
+    experiment: str = "mdt"
+
+    def resolved_uri(self) -> str:
+        """The tracking URI to use."""
+        return self.uri or f"sqlite:///{PROJECT_ROOT / 'mlflow.db'}"
+
+
+@dataclass
+class ExperimentConfig:
+    """One training + evaluation run."""
+
+    name: str = "experiment"
+    seed: int = 0
+    policy: str = "mdt"  # a key of models.registry.REGISTRY
+    model_preset: str = "smoke"  # a preset of that policy
+    model: Any = None  # the policy's config dataclass, filled from the preset
+    env: PlayTableConfig = field(default_factory=PlayTableConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    output_dir: str = "runs"  # relative paths are under the repo root
+
+
+def _policy_spec(name: str, source: str) -> Any:
+    from models.registry import REGISTRY
+
+    if name not in REGISTRY:
+        raise ConfigError(
+            f"{source}: unknown policy {name!r} at key 'policy'{suggest(name, REGISTRY)}"
+        )
+    return REGISTRY[name]
+
+
+def build_config(layers: list[Layer]) -> ExperimentConfig:
+    """Build an ExperimentConfig from (source, nested dict) layers applied in order."""
+    origins: dict[str, str] = {}
+    cfg = ExperimentConfig()
+    # `policy` and `model_preset` decide the type and start of `model`: read them first.
+    policy, preset, preset_src = cfg.policy, cfg.model_preset, "defaults"
+    for source, data in layers:
+        if "policy" in data:
+            policy = coerce(data["policy"], str, "policy", source)
+        if "model_preset" in data:
+            preset = coerce(data["model_preset"], str, "model_preset", source)
+            preset_src = source
+    spec = _policy_spec(policy, "config")
+    if preset not in spec.presets:
+        raise ConfigError(
+            f"{preset_src}: unknown model_preset {preset!r} for policy {policy!r}"
+            f"{suggest(preset, spec.presets)}"
+        )
+    cfg = dataclasses.replace(cfg, policy=policy, model_preset=preset, model=spec.presets[preset]())
+    for source, data in layers:
+        data = {k: v for k, v in data.items() if k not in ("policy", "model_preset")}
+        model_updates = data.pop("model", None)
+        if model_updates is not None:
+            cfg.model = merge(cfg.model, model_updates, source, "model.", origins)
+        cfg = merge(cfg, data, source, "", origins)
+    return cfg
+
+
+def load_config(path: str | Path | None, overrides: list[str] | None = None) -> ExperimentConfig:
+    """Load a config file and apply `--set` overrides; raise ConfigError on any problem."""
+    return build_config(config_layers(path, overrides))
+
+
+def dump_yaml(cfg: ExperimentConfig) -> str:
+    """The resolved config as YAML; loading it back gives the same config."""
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def from_resolved_dict(data: dict, source: str = "config.yaml") -> ExperimentConfig:
+    """Rebuild an ExperimentConfig from a resolved dict (as saved with every run)."""
+    return build_config([(source, data)])
+
+
+def from_yaml(text: str, source: str = "config.yaml") -> ExperimentConfig:
+    """Rebuild an ExperimentConfig from resolved YAML text (a run's `config.yaml`)."""
+    data = yaml.safe_load(text)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
+    return from_resolved_dict(data, source)

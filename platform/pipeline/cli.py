@@ -1,0 +1,57 @@
+"""Run a multi-stage pipeline: `python -m platform.pipeline pipelines/<x>.yaml [--set ...]`.
+
+A pipeline file is a list of named stages (`train`, `evaluate`, `sweep`, `compare`, `report`)
+with explicit `inputs` (platform/pipeline/spec.py), run or resumed in order by the runner
+(platform/pipeline/runner.py). `python -m platform.pipeline schedule pipelines/<x>.yaml --at
+02:00` installs a cron entry (platform/pipeline/schedule.py); `--list` and `--remove` manage them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from platform.cli import add_cluster_args
+from platform.config import ConfigError
+from platform.pipeline.runner import PipelineRunner, default_out_dir
+from platform.pipeline.spec import load_pipeline
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point (`schedule` as first argument manages cron entries)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "schedule":
+        from platform.pipeline.schedule import main as schedule_main
+
+        return schedule_main(argv[1:])
+    parser = argparse.ArgumentParser(prog="python -m platform.pipeline", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("pipeline", help="pipelines/<x>.yaml")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override the config of every train/evaluate/sweep stage")
+    parser.add_argument("--only", metavar="STAGE", help="run (retry) this stage alone")
+    parser.add_argument("--force", action="append", default=[], metavar="STAGE",
+                        help="rerun this stage from scratch even if unchanged")
+    parser.add_argument("--out", help="pipeline directory (default runs/pipelines/<name>)")
+    add_cluster_args(parser, "training tasks and evaluation actors")
+    parser.add_argument("--dry-run", action="store_true", help="print the stages and exit")
+    args = parser.parse_args(argv)
+    try:
+        spec = load_pipeline(args.pipeline)
+        for name in args.force:
+            spec.stage(name)
+        out = Path(args.out) if args.out else default_out_dir(spec)
+        runner = PipelineRunner(spec, out, args.overrides, args.tracking_uri, args.ray_address)
+        if args.dry_run:
+            for stage in spec.stages:
+                prev = runner.recorded(stage.name)
+                fp = runner.fingerprint(stage)
+                state = "unchanged" if prev and prev.fingerprint == fp else "to run"
+                deps = ", ".join(stage.depends_on()) or "-"
+                print(f"  {stage.name:<16} {stage.kind:<9} needs {deps:<30} {state} ({fp})")
+            return 0
+        return runner.run(only=args.only, force=tuple(args.force))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2

@@ -1,0 +1,130 @@
+"""The sweep driver: one MLflow parent run, the trials on Ray Tune, the results table and plot.
+
+Re-running the same command resumes: finished trials are read back from their `result.json`,
+an interrupted trial continues from its last checkpoint, and the same MLflow parent run is
+reused. A trial that crashes is retried (`max_failures`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+
+from platform import benchmarks
+from platform.config import ExperimentConfig, Layer, dump_yaml
+from platform.paths import resolve_path
+from platform.sweep.callback import trial_tracker
+from platform.sweep.results import aggregate, format_table, mlflow_key, plot_table
+from platform.sweep.search import grid_space, optuna_searcher, optuna_space, plain
+from platform.sweep.spec import SweepSpec
+from platform.sweep.trials import SweepContext, TrialPlan, run_trial, write_plan
+
+
+def default_sweep_dir(spec: SweepSpec, base_cfg: ExperimentConfig) -> Path:
+    """`runs/sweeps/<sweep>/<base name>_<hash>`: trials of another base config never mix in."""
+    digest = hashlib.sha1(dump_yaml(base_cfg).encode()).hexdigest()[:8]
+    return resolve_path(base_cfg.output_dir) / "sweeps" / spec.name / f"{base_cfg.name}_{digest}"
+
+
+def run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir: Path,
+              base_cfg: ExperimentConfig, plans: list[TrialPlan]) -> dict:
+    """Run (or resume) the sweep's trials on Ray Tune and build the results table.
+
+    `plans` are the grid trials the driver resolved (platform.sweep.trials.plan_trials); an
+    optuna search resolves its trials as Optuna suggests them.
+    """
+    import ray
+    from ray import tune
+
+    from platform.cluster import init_ray
+    from platform.tracking import log_run_record, resume_or_start_run, tracker_for
+
+    os.environ.setdefault("TUNE_DISABLE_STRICT_METRIC_CHECKING", "1")
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    tracker = tracker_for(base_cfg)
+    parent_id, new = resume_or_start_run(tracker, sweep_dir / "mlflow_parent_run_id", f"sweep-{spec.name}",
+                                         tags={"kind": "sweep"})
+    if new:
+        log_run_record(tracker, parent_id, dump_yaml(base_cfg))
+        tracker.log_text(parent_id, Path(source).read_text(), "sweep.yaml")
+    print(f"[sweep] MLflow parent run {parent_id} ({tracker.uri})", flush=True)
+    t0 = time.time()
+    try:
+        init_ray()
+        benchmarks.prepare(base_cfg)  # once, here: parallel trials would race to collect it
+        for plan in plans:
+            write_plan(sweep_dir, plan)
+        cpus = ray.cluster_resources().get("CPU", 1)
+        max_conc = spec.search.max_concurrent or max(1, int(cpus // spec.cpu_per_trial))
+        if spec.search.algorithm == "optuna":
+            search_alg, num_samples = optuna_searcher(spec, base_layers, source, sweep_dir), spec.search.num_samples
+            space = optuna_space(spec)
+        else:
+            search_alg, num_samples, space = None, 1, grid_space(plans)
+        tuner = tune.Tuner(
+            tune.with_resources(tune.with_parameters(run_trial, ctx=SweepContext(str(sweep_dir))),
+                                {"cpu": spec.cpu_per_trial}),
+            param_space=space,
+            tune_config=tune.TuneConfig(
+                metric=spec.metric.name, mode=spec.metric.mode, search_alg=search_alg,
+                num_samples=num_samples, max_concurrent_trials=max_conc,
+                trial_dirname_creator=lambda t: f"trial_{t.trial_id}",
+            ),
+            run_config=tune.RunConfig(
+                name="tune", storage_path=str(sweep_dir),
+                failure_config=tune.FailureConfig(max_failures=spec.max_failures),
+                callbacks=[trial_tracker(tracker, parent_id, sweep_dir)],
+                verbose=1,
+            ),
+        )
+        grid = tuner.fit()
+        rows = []
+        for res in grid:
+            if res.error is not None or not (res.metrics or {}).get("done"):
+                print(f"[sweep] a trial failed after retries: {res.error}", flush=True)
+                continue
+            trial = res.config["trial"]
+            rows.append({
+                "params": {k: plain(v) for k, v in trial["params"].items()},
+                "seed": trial["seed"],
+                "metrics": {k: v for k, v in res.metrics.items() if k.startswith("eval/")},
+            })
+        param_keys = list(spec.params)
+        table = aggregate(rows, param_keys)
+        shown = list(dict.fromkeys([spec.metric.name, *benchmarks.metrics(base_cfg).table]))
+        text = format_table(table, param_keys, shown)
+        prefix = benchmarks.metrics(base_cfg).per_task
+        tasks = sorted({k for e in table for k in e if prefix and isinstance(k, str) and k.startswith(prefix)})
+        task_text = format_table(table, param_keys, tasks) if tasks else ""
+        out = sweep_dir / "results.md"
+        out.write_text(f"# {spec.name}\n\n{text}\n\nPer-task success:\n\n{task_text}\n")
+        (sweep_dir / "results.json").write_text(json.dumps({"rows": rows, "table": table}, indent=1))
+        plot = sweep_dir / f"{spec.name}_{spec.metric.name.replace('/', '_')}.png"
+        plot_table(table, spec.metric.name, plot)
+        for path in (out, sweep_dir / "results.json", plot):
+            tracker.log_artifact(parent_id, path)
+        summary = {}
+        for entry in table:
+            label = ",".join(f"{k.split('.')[-1]}={v}" for k, v in entry["setting"].items()) or "base"
+            for m in shown:
+                if m in entry:
+                    summary[mlflow_key(f"{m}/{label}/mean")] = entry[m][0]
+                    summary[mlflow_key(f"{m}/{label}/std")] = entry[m][1]
+        tracker.log_metrics(parent_id, summary)
+        tracker.log_metrics(parent_id, {"sweep/wall_s": time.time() - t0,
+                                        "sweep/trials_ok": len(rows)})
+        n_expected = len(plans) if spec.search.algorithm == "grid" else spec.search.num_samples
+        status = "FINISHED" if len(rows) == n_expected else "FAILED"
+        tracker.end_run(parent_id, status)
+    except BaseException:
+        tracker.end_run(parent_id, "KILLED")
+        raise
+    print(f"\n[sweep] {spec.name}: {len(rows)} trials in {time.time() - t0:.0f}s\n\n{text}\n")
+    if task_text:
+        print(f"Per-task success:\n\n{task_text}\n")
+    print(f"[sweep] table: {out}\n[sweep] plot: {plot}\n[sweep] MLflow: mlflow ui --backend-store-uri "
+          f"{tracker.uri}  (parent run {parent_id})")
+    return {"rows": rows, "table": table, "text": text, "parent_run_id": parent_id}

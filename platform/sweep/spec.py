@@ -1,0 +1,123 @@
+"""The sweep file: plain data naming a base config, the metric, a search and the params.
+
+Parsed strictly by the config loader (platform/config/loader.py), so an unknown key, a wrong
+type or a bad value names the file and the key. The params are checked against the base
+config later, when the driver resolves every trial (platform/sweep/trials.py).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from platform.config import ConfigError, merge, read_yaml
+
+# "variants": named joint settings, {variants: {name: {dotted.key: value, ...}}}; grid only
+DISTRIBUTIONS = ("grid", "choice", "uniform", "loguniform", "int", "variants")
+
+
+@dataclass
+class MetricSpec:
+    """The metric a sweep optimises and reports first."""
+
+    name: str = "eval/avg_len"
+    mode: str = "max"
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("max", "min"):
+            raise ValueError(f"metric.mode must be 'max' or 'min', got {self.mode!r}")
+
+
+@dataclass
+class SearchSpec:
+    """How trials are chosen."""
+
+    algorithm: str = "grid"  # grid: every combination x seeds; optuna: TPE over ranges
+    seeds: tuple[int, ...] = (0,)
+    num_samples: int = 8  # optuna only: number of trials
+    max_concurrent: int = 0  # 0: as many as the CPUs allow
+    sampler_seed: int = 0  # optuna only
+
+    def __post_init__(self) -> None:
+        if self.algorithm not in ("grid", "optuna"):
+            raise ValueError(f"search.algorithm must be 'grid' or 'optuna', got {self.algorithm!r}")
+        if not self.seeds:
+            raise ValueError("search.seeds must list at least one seed")
+        if self.num_samples < 1:
+            raise ValueError(f"search.num_samples must be >= 1, got {self.num_samples}")
+
+
+@dataclass
+class SweepSpec:
+    """A parsed sweep file."""
+
+    name: str
+    base: str
+    metric: MetricSpec = field(default_factory=MetricSpec)
+    search: SearchSpec = field(default_factory=SearchSpec)
+    params: dict[str, dict[str, Any]] = field(default_factory=dict)
+    cpu_per_trial: float = 1.0
+    max_failures: int = 2
+    description: str = ""
+
+
+def load_sweep(path: str | Path) -> SweepSpec:
+    """Parse and validate a sweep file (not yet its params against the base config)."""
+    source = str(path)
+    data = read_yaml(path)
+    for required in ("name", "base"):
+        if required not in data:
+            raise ConfigError(f"{source}: missing key '{required}'")
+    data = {**data, "params": data.get("params") or {}}
+    if not isinstance(data["params"], dict):
+        raise ConfigError(f"{source}: key 'params' expects a mapping of dotted config keys")
+    spec = merge(SweepSpec(name="", base=""), data, source)
+    _check_params(spec, source)
+    return spec
+
+
+def _check_params(spec: SweepSpec, source: str) -> None:
+    params = spec.params
+    for key, dist in params.items():
+        if not isinstance(dist, dict) or len(dist) != 1 or next(iter(dist)) not in DISTRIBUTIONS:
+            raise ConfigError(
+                f"{source}: params.{key} must be one of "
+                + ", ".join(f"{{{d}: ...}}" for d in DISTRIBUTIONS) + f", got {dist!r}"
+            )
+        kind, values = next(iter(dist.items()))
+        if kind == "variants" and (
+            not isinstance(values, dict) or not values
+            or not all(isinstance(v, dict) and v and all(isinstance(k, str) for k in v) for v in values.values())
+        ):
+            raise ConfigError(f"{source}: params.{key}.variants needs a mapping of names to "
+                              f"non-empty mappings of dotted config keys, got {values!r}")
+        if kind in ("grid", "choice") and (not isinstance(values, list) or not values):
+            raise ConfigError(f"{source}: params.{key}.{kind} needs a non-empty list")
+        if kind in ("uniform", "loguniform", "int") and (
+            not isinstance(values, list) or len(values) != 2 or not values[0] < values[1]
+        ):
+            raise ConfigError(f"{source}: params.{key}.{kind} needs [low, high] with low < high")
+        if kind == "loguniform" and values[0] <= 0:
+            raise ConfigError(f"{source}: params.{key}.loguniform needs low > 0")
+    if spec.search.algorithm == "grid":
+        bad = [k for k, d in params.items() if next(iter(d)) not in ("grid", "variants")]
+        if bad:
+            raise ConfigError(f"{source}: search.algorithm grid takes only {{grid: [...]}} params; "
+                              f"{bad[0]} is {params[bad[0]]!r} (use algorithm: optuna)")
+    elif any(next(iter(d)) == "variants" for d in params.values()):
+        raise ConfigError(f"{source}: {{variants: ...}} params need search.algorithm grid")
+
+
+def grid_points(spec: SweepSpec) -> list[dict[str, Any]]:
+    """Every combination of the grid params (in file order)."""
+    keys = list(spec.params)
+    values = [spec.params[k]["grid"] if "grid" in spec.params[k] else list(spec.params[k]["variants"])
+              for k in keys]
+    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*values)]
+
+
+def variant_settings(spec: SweepSpec) -> dict[str, dict[str, dict[str, Any]]]:
+    """{param key: {variant name: {dotted config key: value}}} of the sweep's `variants` params."""
+    return {k: d["variants"] for k, d in spec.params.items() if "variants" in d}

@@ -1,0 +1,216 @@
+"""Sweep trials: each resolved once by the driver, run by a Ray Tune function trainable.
+
+The driver resolves every trial's config (`plan_trial`: base layers + the trial's params +
+its seed + the trial's thread count, finalized by the benchmark) and writes the YAML to
+`<sweep>/plans/<key>.yaml`; the trainable trains exactly that YAML and the MLflow callback
+logs exactly that YAML, so params, artifact and training can never disagree. A trial whose
+params only change sampling (`model.diffusion.sampler`, ...) evaluates one training run
+shared with the other settings of its seed instead of training its own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from platform import benchmarks
+from platform.config import ExperimentConfig, Layer, build_config, dump_yaml, from_yaml, nest
+from platform.evaluate import eval_time_keys
+from platform.files import atomic_write_text
+from platform.sweep.spec import SweepSpec, grid_points, variant_settings
+
+
+@dataclass(frozen=True)
+class TrialPlan:
+    """One training + evaluation of a sweep, resolved by the driver."""
+
+    key: str  # the directory name under trials/ (and the MLflow child run's key)
+    params: dict[str, Any]
+    seed: int
+    config_yaml: str  # what the trial trains and evaluates, and what MLflow logs
+    train_key: str = ""  # sampling-only trials: the shared training run's directory under train/
+    train_yaml: str = ""  # ... and its config
+
+
+@dataclass(frozen=True)
+class SweepContext:
+    """What every trial of one sweep shares (passed with `tune.with_parameters`)."""
+
+    sweep_dir: str
+
+
+def fmt(v: Any) -> str:
+    """A param value as it appears in names and tables."""
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def trial_key(params: dict[str, Any], seed: int) -> str:
+    """A short, stable directory name for a trial."""
+    parts = [f"{k.split('.')[-1]}={fmt(v)}" for k, v in params.items()]
+    text = ",".join(parts) + f",seed={seed}"
+    digest = hashlib.sha1(json.dumps([params, seed], sort_keys=True, default=str).encode()).hexdigest()[:6]
+    safe = "".join(c if c.isalnum() or c in "=,._-" else "_" for c in text)
+    return f"{safe[:80]}_{digest}"
+
+
+def trial_config(base_layers: list[Layer], params: dict[str, Any], seed: int, source: str,
+                 variants: dict[str, dict[str, dict[str, Any]]] | None = None) -> ExperimentConfig:
+    """The resolved config of one setting and seed; a `variants` param applies its settings."""
+    layers = list(base_layers)
+    for key, value in params.items():
+        if variants and key in variants:  # one variant = several keys set together
+            for sub_key, sub_value in variants[key][value].items():
+                layers.append((f"{source}: params.{key}.variants.{value}", nest(sub_key, sub_value)))
+            continue
+        layers.append((f"{source}: params.{key}", nest(key, value)))
+    layers.append((f"{source}: search.seeds", {"seed": seed}))
+    return benchmarks.finalize(build_config(layers))
+
+
+def split_eval_time_params(params: dict[str, Any], model_cfg: Any) -> tuple[dict, dict]:
+    """(params that need their own training run, params that only change sampling)."""
+    keys = eval_time_keys(model_cfg)
+    return ({k: v for k, v in params.items() if k not in keys},
+            {k: v for k, v in params.items() if k in keys})
+
+
+def shared_train_dir(sweep_dir: str | Path, params: dict[str, Any], model_cfg: Any, seed: int) -> Path:
+    """Where the trials that differ only in sampling fields share one training run."""
+    train_params, _ = split_eval_time_params(params, model_cfg)
+    name = trial_key(train_params, seed) if train_params else f"base_seed{seed}"
+    return Path(sweep_dir) / "train" / name
+
+
+def plan_trial(spec: SweepSpec, base_layers: list[Layer], source: str, params: dict[str, Any],
+               seed: int, key: str | None = None) -> TrialPlan:
+    """Resolve one trial, once: its config (with the CPUs the trial reserves as torch threads
+    when the base leaves threads at 0) and, for sampling-only params, the shared training's."""
+    variants = variant_settings(spec)
+    cfg = trial_config(base_layers, params, seed, source, variants)
+    if cfg.train.num_threads == 0:  # use the CPUs this trial reserved, at least one thread
+        threads = max(1, int(spec.cpu_per_trial))
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_threads=threads))
+    plan = TrialPlan(key or trial_key(params, seed), params, seed, dump_yaml(cfg))
+    train_params, sampling = split_eval_time_params(params, cfg.model)
+    if sampling:
+        # a `variants` param always counts as a training param (its keys are set together)
+        train_cfg = trial_config(base_layers, train_params, seed, source, variants)
+        train_cfg = dataclasses.replace(train_cfg, train=cfg.train)  # same threads as the trial
+        name = shared_train_dir("", params, cfg.model, seed).name
+        plan = dataclasses.replace(plan, train_key=name, train_yaml=dump_yaml(train_cfg))
+    return plan
+
+
+def plan_trials(spec: SweepSpec, base_layers: list[Layer], source: str) -> list[TrialPlan]:
+    """Every grid trial resolved (a bad value stops the sweep before anything runs). For an
+    optuna search, which samples its params later, the ends of every range are checked
+    instead and no plan is returned."""
+    if spec.search.algorithm == "grid":
+        return [plan_trial(spec, base_layers, source, params, seed)
+                for params in grid_points(spec) for seed in spec.search.seeds]
+    for key, dist in spec.params.items():
+        kind, values = next(iter(dist.items()))
+        for value in values if kind in ("choice", "grid") else values[:2]:
+            if kind == "int":
+                value = int(value)
+            trial_config(base_layers, {key: value}, spec.search.seeds[0], source)
+    return []
+
+
+def plan_path(sweep_dir: str | Path, key: str) -> Path:
+    """Where the driver writes a trial's plan."""
+    return Path(sweep_dir) / "plans" / f"{key}.yaml"
+
+
+def write_plan(sweep_dir: str | Path, plan: TrialPlan) -> None:
+    """Store a plan for the trainable and the MLflow callback (atomically)."""
+    atomic_write_text(plan_path(sweep_dir, plan.key), yaml.safe_dump(dataclasses.asdict(plan), sort_keys=False))
+
+
+def read_plan(sweep_dir: str | Path, key: str) -> TrialPlan:
+    """A plan the driver wrote."""
+    return TrialPlan(**yaml.safe_load(plan_path(sweep_dir, key).read_text()))
+
+
+def run_trial(config: dict, ctx: SweepContext) -> None:
+    """Ray Tune function trainable: train + evaluate the planned runs of one trial.
+
+    `config["runs"]` names the plans (one per seed of an optuna trial, one for a grid trial);
+    an optuna trial's objective is the seed mean.
+    """
+    from ray import tune
+
+    finals = []
+    for key in config["runs"]:
+        plan = read_plan(ctx.sweep_dir, key)
+        run_dir = Path(ctx.sweep_dir) / "trials" / plan.key
+
+        def report(m: dict, s: int, rd: Path = run_dir) -> None:
+            tune.report({**m, "step": s, "run_dir": str(rd), "done": False})
+
+        finals.append(_run_planned(plan, Path(ctx.sweep_dir), run_dir, report))
+    final = dict(finals[-1])
+    if len(finals) > 1:
+        for key in finals[0]:
+            vals = [f[key] for f in finals if isinstance(f.get(key), int | float)]
+            if len(vals) == len(finals) and not isinstance(finals[0][key], bool):
+                final[key] = sum(vals) / len(vals)
+    final["done"] = True
+    tune.report(final)
+
+
+def _run_planned(plan: TrialPlan, sweep_dir: Path, run_dir: Path, on_metrics) -> dict:
+    """One planned run: reuse its result if finished, else train (or share a training) and
+    evaluate; the result is written atomically to `result.json`."""
+    from platform.train import run_experiment
+
+    done_file = run_dir / "result.json"
+    if done_file.is_file():
+        print(f"[sweep] {run_dir.name}: already finished, reusing its result", flush=True)
+        return json.loads(done_file.read_text())
+    cfg = from_yaml(plan.config_yaml, f"{run_dir}/config.yaml")
+    if plan.train_yaml:
+        return run_eval_time_trial(cfg, from_yaml(plan.train_yaml, f"train/{plan.train_key}/config.yaml"),
+                                   sweep_dir / "train" / plan.train_key, run_dir, on_metrics)
+    result = run_experiment(cfg, run_dir, resume=True, evaluate=True, on_metrics=on_metrics)
+    final = {k: v for k, v in result["metrics"].items() if k != "details"}
+    final.update(step=cfg.train.max_steps, run_dir=str(run_dir), checkpoint=result["checkpoint"])
+    atomic_write_text(done_file, json.dumps(final, indent=1))
+    return final
+
+
+def run_eval_time_trial(cfg: ExperimentConfig, train_cfg: ExperimentConfig, train_dir: Path,
+                        run_dir: Path, on_metrics=None) -> dict:
+    """A trial whose sampling params need no retraining: evaluate the shared checkpoint.
+
+    The shared training run is trained once (or resumed) under a file lock, so concurrent
+    trials sharing it wait for the first; then this trial's sampling fields are applied to the
+    loaded policy (platform.evaluate.apply_eval_time_overrides).
+    """
+    from platform.evaluate import evaluate_checkpoint
+    from platform.train import run_experiment
+
+    train_dir.mkdir(parents=True, exist_ok=True)
+    with open(train_dir / ".train.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            ckpt = run_experiment(train_cfg, train_dir, resume=True, evaluate=False,
+                                  on_metrics=on_metrics)["checkpoint"]
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run_dir / "config.yaml", dump_yaml(cfg))
+    metrics = evaluate_checkpoint(ckpt, cfg)
+    atomic_write_text(run_dir / "eval.json", json.dumps(metrics, indent=1))
+    final = {k: v for k, v in metrics.items() if k != "details"}
+    # "checkpoint" is left out on purpose: the callback would copy the shared one into every run
+    final.update(step=cfg.train.max_steps, run_dir=str(run_dir), shared_checkpoint=str(ckpt))
+    atomic_write_text(run_dir / "result.json", json.dumps(final, indent=1))
+    return final

@@ -5,7 +5,7 @@
 # after a kill), not the paper's effect: with 60 steps and 60-step rollouts both arms scored
 # success 0 (1 rollout each, 2026-12-14) and the comparison means nothing.
 #
-# Data (scripted expert, platform/envs/libero_expert.py; it solves in/on goals only, so the
+# Data (scripted expert, platform/envs/libero_expert/; it solves in/on goals only, so the
 # tasks are pick-and-place ones it was checked to solve):
 #   stage 1, LIBERO-90 tasks 9 (KITCHEN_SCENE1 black bowl on the plate) and 50 (LIVING_ROOM_SCENE2
 #     alphabet soup in the basket), 2 demos each:

@@ -31,7 +31,7 @@ train:
   checkpoint_every: 500
   log_every: 50
 eval:
-  sequences: official      # CALVIN's get_sequences (calvin.md 2.2)
+  sequences: official      # CALVIN's get_sequences (docs/calvin.md, "Evaluation-sequence generator")
   num_chains: 100          # CALVIN uses 1000; 100 keeps a CPU evaluation under an hour
   chain_length: 5
   max_steps_per_task: 360  # CALVIN's EP_LEN

@@ -2,7 +2,8 @@
 
 Run from the repo root (`python -m platform.<cmd>`): this folder then shadows the stdlib
 module, which torch, ray, mlflow and pytest all call (`platform.system()`, ...). So we load
-the stdlib file under the name `platform` and copy its public names here (see stack.md).
+the stdlib file under the name `platform` and copy its public names here (docs/environment.md,
+"The stdlib platform name").
 """
 
 import importlib.util as _ilu

@@ -1,4 +1,4 @@
-# The paper's result tables as data (Reuss et al., RSS 2024; ../shared/reference/mdt_paper.tex).
+# The paper's result tables as data (Reuss et al., RSS 2024: the tables of the paper's LaTeX source).
 # Each table is keyed by the \label of its LaTeX table; `columns` says what each number is.
 # Success rates are fractions (the .tex prints CALVIN rates as percent in one table and as
 # fractions in another; both are stored as fractions here). LIBERO rates stay in percent, as
@@ -7,7 +7,7 @@
 # Printed as in the .tex although inconsistent there (avg_len != sum of the success rates):
 # "tab: CALVIN Long horizon" ABCD Distill-D (3.12 vs 3.16), "tab: MDTV ssl abalations"
 # MDT-V Abl. 1 (3.45 vs 3.58) and MDT-V with CLA only (4.37 vs 4.32).
-source: mdt_paper.tex
+source: Reuss et al., Multimodal Diffusion Transformer, RSS 2024 (LaTeX tables)
 tables:
   "tab: CALVIN Long horizon":
     caption: CALVIN D->D and ABCD->D, 1000 chains, mean over 3 seeds

@@ -126,7 +126,7 @@ def test_adapter_resets_to_a_symbolic_state_and_steps(adapter):
 @pytest.mark.parametrize("change, task, joint, value", [
     ({"drawer": "closed"}, "open_drawer", "base__drawer", 0.20),
     # LED on from the symbolic state: ONE press turns it off (calvin_env HEAD's button reset
-    # fix; at the calvin submodule pin 1431a46 it took two, calvin.md 3 version skew)
+    # fix; at the calvin submodule pin 1431a46 it took two, docs/calvin.md, "Version skew")
     ({"led": 1}, "turn_off_led", "base__button", 0.02),
     ({"lightbulb": 0}, "turn_on_lightbulb", "base__switch", 0.088),
     ({"lightbulb": 1}, "turn_off_lightbulb", "base__switch", 0.0),

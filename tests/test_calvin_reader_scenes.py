@@ -19,7 +19,7 @@ from tests.fixtures.calvin_official import (
 
 SMALL = dict(image_size=16, gripper_size=8, tactile_size=(4, 3))
 SEG = 70  # frames per scene (one segment each, back to back; >= 64 for a language window)
-# the scene YAMLs' object order (calvin.md 1.2): which colour each stored slot holds
+# the scene YAMLs' object order (docs/calvin.md, "Block-slot order of scenes A and C"): which colour each stored slot holds
 STORED_ORDER = {"calvin_scene_A": ("pink", "blue", "red"), "calvin_scene_B": ("red", "blue", "pink"),
                 "calvin_scene_C": ("blue", "red", "pink"), "calvin_scene_D": ("red", "blue", "pink")}
 SPLITS = {"ABC": ("calvin_scene_B", "calvin_scene_C", "calvin_scene_A"),

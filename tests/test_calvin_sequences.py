@@ -1,4 +1,5 @@
-"""CALVIN's symbolic task model and evaluation-sequence generator (calvin.md 2.2, 2.3)."""
+"""CALVIN's symbolic task model and evaluation-sequence generator (docs/calvin.md,
+"Evaluation-sequence generator", "Scene reset from a symbolic state")."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from platform.calvin import rules as CR
 from platform.calvin import sequences as CS
 from platform.eval.chains import make_chains, official_chains
 
-# calvin.md 2.2: the first of CALVIN's 1000 sequences (numpy 2.4.6, legacy RandomState)
+# docs/calvin.md, "Evaluation-sequence generator": the first of CALVIN's 1000 sequences (numpy 2.4.6, legacy RandomState)
 FIRST = (
     {"led": 1, "lightbulb": 1, "slider": "left", "drawer": "open", "red_block": "slider_left",
      "blue_block": "table", "pink_block": "slider_right", "grasped": 0},
@@ -140,7 +141,7 @@ def test_all_1000_official_sequences_match_calvins_statistics():
     assert seqs[0] == FIRST and len(seqs) == 1000
     counts = Counter(t for _, tasks in seqs for t in tasks)
     assert len(counts) == 34
-    # calvin.md 2.2: place_in_slider 398, open_drawer 379; lift_*_drawer rarest at 17-23
+    # docs/calvin.md, "Evaluation-sequence generator": place_in_slider 398, open_drawer 379; lift_*_drawer rarest at 17-23
     assert counts["place_in_slider"] == 398 and counts["open_drawer"] == 379
     assert sorted(counts[f"lift_{c}_block_drawer"] for c in CR.BLOCKS) == [17, 23, 23]
     per_state = Counter(tuple(s.items()) for s, _ in seqs)

@@ -68,7 +68,7 @@ def test_perceiver_latents_depend_on_every_token_and_gradients_reach_all_paramet
 
 
 def test_perceiver_paper_size_matches_the_authors_count() -> None:
-    # digest 7.2: the authors' Perceiver (D 384, depth 6, 8 x 64 heads, 3 latents) has 11.81 M
+    # docs/reference_impl.md, "Parameter counts": the authors' Perceiver (D 384, depth 6, 8 x 64 heads, 3 latents) has 11.81 M
     p = PerceiverResampler(dim=384, depth=6, n_heads=8, dim_head=64, n_latents=3)
     assert abs(sum(q.numel() for q in p.parameters()) / 1e6 - 11.81) < 0.01
 
@@ -98,7 +98,7 @@ def test_map_pooling_backpropagates_into_tokens_and_its_parameters() -> None:
 
 
 def test_map_pooling_paper_size_matches_the_authors_count() -> None:
-    # digest 7.2: Voltron's MAPBlock at D 384 (the authors' CLA head) has 2.51 M
+    # docs/reference_impl.md, "Parameter counts": Voltron's MAPBlock at D 384 (the authors' CLA head) has 2.51 M
     pool = MAPPooling(dim=384, n_heads=16)
     assert abs(sum(q.numel() for q in pool.parameters()) / 1e6 - 2.51) < 0.01
     with pytest.raises(ValueError, match="divisible"):

@@ -1,4 +1,4 @@
-"""Specs of the 34-task oracle (CALVIN's success tests, calvin.md 2.1) on teleported scenes.
+"""Specs of the 34-task oracle (CALVIN's success tests, docs/calvin.md, "The 34 tasks and their success tests") on teleported scenes.
 
 Each category gets success and failure cases: blocks and the hand are put in place with
 pybullet resets (no stepping), then contacts are recomputed and the oracle judges the pair of

@@ -223,7 +223,7 @@ def test_validation_sentences_are_held_out_from_every_training_sentence():
     assert len(train) == len(set(train)), "a training sentence is used for two tasks"
     assert not {v.lower() for v in VAL_INSTRUCTIONS.values()} & set(train)
     assert len(set(VAL_INSTRUCTIONS.values())) == 34
-    # CALVIN's validation wording (calvin.md 2.1)
+    # CALVIN's validation wording (docs/calvin.md, "Validation sentences")
     assert VAL_INSTRUCTIONS["rotate_red_block_right"] == "take the red block and rotate it to the right"
     assert VAL_INSTRUCTIONS["push_into_drawer"] == "slide the block that it falls into the drawer"
     for t in T.TASKS:

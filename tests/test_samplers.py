@@ -223,7 +223,7 @@ def test_policy_sampler_change_needs_no_new_weights_and_changes_the_actions() ->
 
 
 def test_image_goal_inference_is_deterministic_and_depends_on_the_goal_image() -> None:
-    # the authors' image-goal forward() is broken (digest 1.8.7); ours must condition on it.
+    # the authors' image-goal forward() is broken (docs/reference_impl.md, "Image-goal forward"); ours must condition on it.
     # 64 px: at 32 px the ResNet's last map is 1 x 1 and spatial-softmax keypoints are constant
     cfg = tiny_config(image_size_static=64)
     torch.manual_seed(0)
@@ -322,7 +322,12 @@ def test_evaluate_cli_rejects_an_architecture_override_before_running(tiny_check
 def test_sampling_sweep_trials_share_one_training_run(tmp_path) -> None:
     from platform.config import config_layers, from_yaml
     from platform.sweep.spec import load_sweep
-    from platform.sweep.trials import plan_trials, shared_train_dir, split_eval_time_params, trial_config
+    from platform.sweep.trials import (
+        plan_trials,
+        shared_train_dir,
+        split_eval_time_params,
+        trial_config,
+    )
 
     spec = load_sweep("sweeps/sampling.yaml")
     layers = config_layers(spec.base)

@@ -1,8 +1,8 @@
 """CALVIN's symbolic task model: the state, the 34 tasks' rules and categories, rule matching.
 
-The one rule table of the project (CALVIN's `multistep_sequences.py`, calvin.md 2.2): the
-play table's oracle and chain generator, the official sequence generator and the calvin_env
-reset all read it. A symbolic state maps the keys led, lightbulb (0/1), slider (right/left),
+The one rule table of the project (CALVIN's `multistep_sequences.py`; docs/calvin.md,
+"Symbolic state"): the play table's oracle and chain generator, the official sequence
+generator and the calvin_env reset all read it. A symbolic state maps the keys led, lightbulb (0/1), slider (right/left),
 drawer (closed/open), red/blue/pink_block (table, slider_right, slider_left, drawer, grasped,
 stacked_top, stacked_bottom) and grasped (0/1) to values. A task is a list of
 (condition, effect) rules; it applies in a state when EXACTLY ONE rule's condition holds

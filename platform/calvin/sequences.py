@@ -1,7 +1,7 @@
 """CALVIN's evaluation-sequence generator and scene seed, reproduced exactly.
 
 Re-implements `get_sequences` of `calvin_models/calvin_agent/evaluation/multistep_sequences.py`
-(calvin.md 2.2) over the rule table of platform/calvin/rules.py:
+(docs/calvin.md, "Evaluation-sequence generator") over the rule table of platform/calvin/rules.py:
   1. 192 initial states: every combination with 1 or 2 blocks on the table, at most one block
      on each slider side, nothing grasped;
   2. `np.array_split(range(num_sequences), 192)` sequences per state;
@@ -123,7 +123,9 @@ def fnv1_32(data: bytes, seed: int = 0) -> int:
 
 
 def initial_condition_seed(state: Mapping) -> int:
-    """CALVIN's scene seed: `pyhash.fnv1_32()(str(initial_condition.values()))` (calvin.md 2.3).
+    """CALVIN's scene seed: `pyhash.fnv1_32()(str(initial_condition.values()))`.
+
+    See docs/calvin.md, "Scene reset from a symbolic state".
 
     pyhash hashes a Python 3 str as its UTF-16 (little-endian, no BOM) bytes, so that is what
     is hashed here; the string is the literal "dict_values([...])" of the state in key order.

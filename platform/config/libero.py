@@ -63,7 +63,8 @@ class LiberoEnvConfig:
     render: bool = True  # False: no camera observations (20-35 steps/s instead of 1.5-5)
     renderer: str = "egl"  # MUJOCO_GL: egl or osmesa (both Mesa llvmpipe on a CPU machine)
     # anti-aliasing off and a 1024 shadow map: ~30 % faster rendering, mean pixel difference
-    # 2.3/255 against LIBERO's defaults (libero.md); default off so images match the datasets
+    # 2.3/255 against LIBERO's defaults (docs/libero.md, "Fast-render patch"); default off so
+    # images match the datasets
     fast_render: bool = False
     settle_steps: int = 5  # zero actions after setting an initial state (LIBERO's evaluation)
     control_freq: int = 20

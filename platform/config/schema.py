@@ -111,8 +111,9 @@ class EvalConfig(Extensible):
     # the registered benchmark whose protocol evaluates the policy, e.g. calvin_env (CALVIN
     # chains on the official simulator); auto: the one that data.benchmark names for it
     benchmark: str = "auto"
-    # official: CALVIN's get_sequences (calvin.md 2.2); playtable: the play table's own chain
-    # generator (its task set); auto: official on calvin_env, playtable on the play table
+    # official: CALVIN's get_sequences (docs/calvin.md, "Evaluation-sequence generator");
+    # playtable: the play table's own chain generator (its task set); auto: official on
+    # calvin_env, playtable on the play table
     sequences: str = "auto"
     calvin_env: CalvinEnvConfig = field(default_factory=CalvinEnvConfig)  # benchmark: calvin_env
     ext: dict[str, Any] = field(default_factory=dict, repr=False)  # registered extra sections

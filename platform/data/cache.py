@@ -1,7 +1,7 @@
 """Memory-mapped caches of datasets (one-time conversion): the one way the project builds them.
 
 CALVIN stores one `episode_XXXXXXX.npz` per frame; reading ~16 of them per training window is
-what made the authors' loader disk-bound (digest mdt_reference_impl.md 4.1, PR #8). We convert a
+what made the authors' loader disk-bound (docs/reference_impl.md, "Disk bandwidth (PR #8)"). We convert a
 split once into one `.npy` per key (rows = frames sorted by id) and gather batches from
 memory maps.
 

@@ -1,7 +1,7 @@
 """Reader of CALVIN-format splits (official task_D_D / ABC / ABCD / debug, and our collector's).
 
-Format (digest calvin.md 1.1-1.4): `<root>/<split>/episode_XXXXXXX.npz` holds ONE FRAME each;
-`ep_start_end_ids.npy` lists contiguous segments as inclusive [start, end] frame ids (ids need
+Format (docs/calvin.md, "Dataset layout" to "Language annotations"):
+`<root>/<split>/episode_XXXXXXX.npz` holds ONE FRAME each; `ep_start_end_ids.npy` lists contiguous segments as inclusive [start, end] frame ids (ids need
 not start at 0, and segments can have gaps); `lang_annotations/auto_lang_ann.npy` is a pickled
 dict with `language.ann`, `language.task` and `info.indx` (inclusive (start, end));
 `scene_info.npy` ({scene: [first, last]}) is optional and, in the official splits, only in
@@ -44,8 +44,9 @@ from .windows import WindowIndex
 
 __all__ = ["CalvinDataConfig", "CalvinDataset", "CalvinFormatError", "parse_statistics"]
 
-# scene_obs block slots [6:12], [12:18], [18:24] follow each scene YAML's object order (calvin.md
-# 1.2): A lists pink, blue, red and C lists blue, red, pink. Source slot of red, blue, pink:
+# scene_obs block slots [6:12], [12:18], [18:24] follow each scene YAML's object order
+# (docs/calvin.md, "Block-slot order of scenes A and C"): A lists pink, blue, red and C lists
+# blue, red, pink. Source slot of red, blue, pink:
 _BLOCK_ORDER = {"calvin_scene_A": (2, 1, 0), "calvin_scene_C": (1, 0, 2)}
 
 
@@ -79,7 +80,8 @@ class CalvinDataset(WindowIndex):
         self._index_windows(self._starts, n_win)
         self._load_lang()
         # the official splits keep scene_info.npy in training/ only, covering the union of the
-        # training and validation frame ids (calvin.md 1.1), so validation/ reads its sibling's
+        # training and validation frame ids (docs/calvin.md, "scene_info.npy"), so validation/
+        # reads its sibling's
         info_path = self.split_dir / "scene_info.npy"
         if not info_path.is_file():
             info_path = Path(cfg.path) / "training" / "scene_info.npy"

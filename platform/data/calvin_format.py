@@ -1,6 +1,6 @@
-"""Parsers of the CALVIN split's metadata files (calvin.md 1.1-1.4), with errors naming the file
-and the key: ep_start_end_ids.npy, the per-frame file names, auto_lang_ann.npy,
-scene_info.npy and statistics.yaml."""
+"""Parsers of the CALVIN split's metadata files, with errors naming the file and the key:
+ep_start_end_ids.npy, the per-frame file names, auto_lang_ann.npy, scene_info.npy and
+statistics.yaml (docs/calvin.md, "Dataset layout" to "Language annotations")."""
 
 from __future__ import annotations
 

@@ -14,7 +14,7 @@ from platform.files import atomic_write_bytes
 FRAME_KEYS = {"rgb_static": np.uint8, "rgb_gripper": np.uint8, "actions": np.float32,
               "rel_actions": np.float32, "robot_obs": np.float32, "scene_obs": np.float32}
 VECTOR_SHAPES = {"actions": (7,), "rel_actions": (7,), "robot_obs": (15,), "scene_obs": (24,)}
-EMB_DIM = 384  # paraphrase-MiniLM-L6-v2, CALVIN's default (calvin.md 1.3)
+EMB_DIM = 384  # paraphrase-MiniLM-L6-v2, CALVIN's default (docs/calvin.md, "auto_lang_ann.npy")
 
 
 def frame_path(split_dir: Path, frame_id: int) -> Path:

@@ -4,7 +4,7 @@ Paper: "the offset j is sampled from the geometric distribution with bounds j in
 probability 0.1", counted from the observation frame t. The goal frame is t + j, clipped to the
 last frame of the contiguous recording segment that contains t.
 
-Note: the authors' loader (`ExtendedDiskDataset`, digest mdt_reference_impl.md 4.1) does
+Note: the authors' loader (`ExtendedDiskDataset`, docs/reference_impl.md, "Goal window sampling") does
 something slightly different: `window = 1 + geometric(0.1)` rejection-sampled into [21, 50], and
 `goal = (t + action_chunk) + window`, i.e. the goal is 31-60 frames after the observation for a
 10-step chunk. `goal_offset_mode="authors"` reproduces that; "paper" (the default) follows the

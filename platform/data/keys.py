@@ -1,4 +1,4 @@
-"""Key names of the Sample contract: one dict per training window (see ARCHITECTURE.md).
+"""Key names of the Sample contract: one dict per training window (docs/architecture.md, "Contracts").
 
 Images are uint8 HWC numpy arrays. Every reader yields exactly these keys.
 """

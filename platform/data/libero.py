@@ -1,6 +1,6 @@
 """Reader of official LIBERO HDF5 demonstration files, with the paper's sparse language split.
 
-Format (libero.md, LIBERO's `dataset_utils.get_dataset_info`): one file per task;
+Format (docs/libero.md, "Official HDF5 demo layout"; LIBERO's `dataset_utils.get_dataset_info`): one file per task;
 `data.attrs["problem_info"]` is JSON with `language_instruction`; `data/demo_<i>/actions`
 (T, 7) and `data/demo_<i>/obs/<key>` with images `agentview_rgb`, `eye_in_hand_rgb` (uint8,
 stored upside down, OpenGL origin) and proprio `ee_pos` (3), `ee_ori` (3) (or `ee_states`

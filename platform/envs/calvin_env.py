@@ -4,12 +4,12 @@
 config, the symbolic -> physical reset, the instruction loader) works without it. Install it
 from a git clone (README "Official CALVIN"); the env reads its checkout's git HEAD.
 
-Built like CALVIN's dataset-free recipe (calvin.md appendix 2, RL_with_CALVIN.ipynb): compose
+Built like CALVIN's dataset-free recipe (docs/calvin.md, "Hydra composition (dataset-free)"): compose
 `conf/config_data_collection.yaml` with `cameras=static_and_gripper` (no tactile sensor, so no
 tacto), `env.use_vr=false`, `env.show_gui=false`, `env.use_scene_info=true` and `env.use_egl`
 from the config (EGL on a GPU; False = pybullet's CPU TinyRenderer). The task oracle is
 calvin_env's own `Tasks`, instantiated from the checkout's `conf/tasks/new_playtable_tasks.yaml`
-(byte-identical to the calvin repo's copy, calvin.md appendix 3): no port of the tests.
+(byte-identical to the calvin repo's copy, docs/calvin.md, "Task oracle from the checkout"): no port of the tests.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from platform.calvin.sequences import initial_condition_seed
 from platform.config.calvin import CalvinEnvConfig
 from platform.envs.base import EnvAdapter
 
-# evaluation/utils.py: get_env_state_for_initial_condition (calvin.md 2.3)
+# evaluation/utils.py: get_env_state_for_initial_condition (docs/calvin.md, "Scene reset from a symbolic state")
 NEUTRAL_ROBOT_OBS = np.array(
     [0.02586889, -0.2313129, 0.5712808, 3.09045411, -0.02908596, 1.50013585, 0.07999963,
      -1.21779124, 1.03987629, 2.11978254, -2.34205014, -0.87015899, 1.64119093, 0.55344928, 1.0])
@@ -102,7 +102,7 @@ def calvin_env_root(cfg: CalvinEnvConfig) -> Path:
         import calvin_env
 
         if getattr(calvin_env, "__file__", None) is None:
-            # a folder named calvin_env on sys.path shadows the install (calvin.md appendix 1)
+            # a folder named calvin_env on sys.path shadows the install (docs/calvin.md, "Folder named calvin_env on sys.path")
             raise ImportError("`import calvin_env` found a namespace folder, not the package; run "
                               "from another directory or set eval.calvin_env.root")
         root = Path(calvin_env.__file__).resolve().parents[1]
@@ -198,7 +198,7 @@ class CalvinEnvAdapter(EnvAdapter):
 
     def close(self) -> None:
         """Drop the env; its __del__ disconnects once (calling env.close() as well would
-        disconnect a later env of this process that reuses client id 0; calvin.md appendix 1)."""
+        disconnect a later env of this process that reuses client id 0; docs/calvin.md, "pybullet client ids")."""
         self.env = None
 
 

@@ -1,9 +1,10 @@
 """Instruction chains for the CALVIN protocol: CALVIN's official sequences or play-table ones.
 
 Two generators, chosen by `eval.sequences`:
-- "official": CALVIN's own `get_sequences` (platform/calvin/sequences.py; calvin.md 2.2),
+- "official": CALVIN's own `get_sequences` (platform/calvin/sequences.py; docs/calvin.md,
+  "Evaluation-sequence generator"),
   the same 1000 (initial state, 5 tasks) pairs every CALVIN paper reports on. Each chain's scene
-  seed is CALVIN's FNV-1 hash of its initial state (calvin.md 2.3), so a simulator that places
+  seed is CALVIN's FNV-1 hash of its initial state (docs/calvin.md, "Scene reset from a symbolic state"), so a simulator that places
   blocks from the seed reproduces CALVIN's initial scenes.
 - "playtable": the foundation's generator for the play table's own task set: a seeded valid
   symbolic state, then each next task drawn among those applicable whose family differs from

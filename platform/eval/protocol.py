@@ -1,6 +1,6 @@
 """The CALVIN chain protocol, run over a pool of simulation workers (play table or calvin_env).
 
-Per chain (CALVIN `evaluate_policy.py`, calvin.md 2.4): reset once to the chain's initial
+Per chain (CALVIN `evaluate_policy.py`, docs/calvin.md, "Evaluation protocol"): reset once to the chain's initial
 state; for each instruction reset the policy, take the oracle's start state, predict chunks and
 execute them for at most `max_steps_per_task` steps (CALVIN: EP_LEN = 360); success is the
 first step the oracle reports the task; the chain stops at the first failure. Metrics: success

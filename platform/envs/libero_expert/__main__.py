@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 import platform.envs.libero_expert as libero_expert
-from platform.envs.libero import LiberoEnvConfig
+from platform.config.libero import LiberoEnvConfig
 from platform.envs.libero_expert.recorder import generate
 
 

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from platform.config.libero import LiberoEnvConfig
 from platform.data.libero_writer import LiberoDemo, LiberoTaskInfo, write_demo_file
-from platform.envs.libero import LiberoEnv, LiberoEnvConfig, quat_to_axis_angle
+from platform.envs.libero import LiberoEnv, quat_to_axis_angle
 from platform.envs.libero_expert.config import ExpertConfig
 from platform.envs.libero_expert.controller import SequenceExpert
 

@@ -17,6 +17,7 @@ import pybullet as p
 
 from platform.envs.playtable import scene as S
 from platform.envs.playtable import states as T
+from platform.envs.playtable.tasks import ROBOT
 
 OPEN, CLOSE = 1.0, -1.0
 H = T.BLOCK_HALF
@@ -69,7 +70,7 @@ def held_block(env) -> str | None:
     info = env.get_info()
     for name, b in info["blocks"].items():
         bodies = {c[0] for c in b["contacts"]}
-        if bodies == {T.ROBOT}:
+        if bodies == {ROBOT}:
             return name
     return None
 

@@ -66,7 +66,7 @@ def label_window(infos: Sequence[dict], task_start: int, window_end: int, task: 
     """The labelled window (ws, window_end) of a task that started at task_start, or None.
 
     The window is at most WINDOW_MAX frames and starts no earlier than the task. As CALVIN's
-    annotator does (calvin.md 1.3), it gets a label only when exactly one task happened in it
+    annotator does (docs/calvin.md, "Annotator labelling rules"), it gets a label only when exactly one task happened in it
     (the oracle, judged between its first and last frame, finds {task}) and that task was not
     already done DONE_BEFORE_END frames before the window's end.
     """

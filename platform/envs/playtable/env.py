@@ -12,7 +12,7 @@ from platform.envs.base import EnvAdapter
 from platform.envs.playtable import scene as S
 from platform.envs.playtable import states as ST
 
-# CALVIN's neutral eval pose (calvin.md 1.2): arm joints and gripper; base at ROBOT_BASE_POS.
+# CALVIN's neutral eval pose (docs/calvin.md, "robot_obs (15)"): arm joints and gripper; base at ROBOT_BASE_POS.
 NEUTRAL_ROBOT_OBS = np.array(
     [0.02586889, -0.2313129, 0.5712808, 3.09045411, -0.02908596, 1.50013585, 0.07999963,
      -1.21779124, 1.03987629, 2.11978254, -2.34205014, -0.87015899, 1.64119093, 0.55344928, 1.0],
@@ -24,7 +24,7 @@ ARM_JOINTS = tuple(range(7))
 FINGER_JOINTS = (9, 10)
 HAND_LINK = 8
 TCP_LINK = 11
-# CALVIN robot control: position control, max force 200, max velocity 2 (calvin.md section 3).
+# CALVIN robot control: position control, max force 200, max velocity 2 (docs/calvin.md, "Robot").
 ARM_FORCE = 200.0
 ARM_MAX_VEL = 2.0
 # Target-pose workspace clamp keeps a runaway target from dragging IK into odd solutions.

@@ -16,12 +16,12 @@ import pybullet_data
 
 from platform.files import atomic_write_text
 
-# CALVIN's robot base position (calvin.md section 3); the desk is built around it.
+# CALVIN's robot base position (docs/calvin.md, "Robot"); the desk is built around it.
 ROBOT_BASE_POS = (-0.34, -0.46, 0.24)
 DESK_TOP_Z = 0.43
 PLANK_TOP_Z = 0.44
 
-# Joint limits in CALVIN's scaled ranges (calvin.md 1.2).
+# Joint limits in CALVIN's scaled ranges (docs/calvin.md, "Joint ranges").
 JOINT_LIMITS = {
     "base__slide": (0.0, 0.28),
     "base__drawer": (0.0, 0.22),
@@ -74,7 +74,7 @@ BLOCK_MIN_DIST = 0.085
 DESK_XY = ((-0.55, 0.45), (-0.20, 0.35))
 PLANK_XY = ((-0.45, 0.15), (0.12, 0.33))
 SLIDER_SPLIT_X = -0.15  # cabinet floor left of this is slider_left, right of it slider_right
-# Our counterparts of CALVIN's block spots (calvin.md 2.3; CALVIN's coordinates belong to its
+# Our counterparts of CALVIN's block spots (docs/calvin.md, "Scene reset from a symbolic state"; CALVIN's coordinates belong to its
 # own desk): table spots 22 cm apart in front of the cabinet, clear of button, LED and switch,
 # so that a block can be pushed 10+ cm either way; a third spot for a third table block.
 TABLE_SPOTS = ((-0.20, -0.045), (0.02, -0.045), (-0.09, -0.10))

@@ -1,7 +1,8 @@
 """Symbolic states on the play table: which states a chain starts from, how a state becomes a
 scene (scene_obs), and how a scene reads back as a state.
 
-The keys and values are CALVIN's (platform/calvin/rules.py; calvin.md 2.2, 2.3).
+The keys and values are CALVIN's (platform/calvin/rules.py; docs/calvin.md, "Symbolic state" and
+"Scene reset from a symbolic state").
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def sample_block_poses(rng: np.random.Generator, n: int = 3) -> np.ndarray:
         d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(n) * 9
         if d.min() >= S.BLOCK_MIN_DIST:
             break
-    # CALVIN's eval draws yaw from pi/2 +- pi/8 (calvin.md 2.3)
+    # CALVIN's eval draws yaw from pi/2 +- pi/8 (docs/calvin.md, "Scene reset from a symbolic state")
     yaw = rng.uniform(np.pi / 2 - np.pi / 8, np.pi / 2 + np.pi / 8, n)
     out = np.zeros((n, 6))
     out[:, :2] = xy
@@ -53,7 +54,7 @@ def drawer_spots(drawer_q: float) -> list[tuple[float, float, float]]:
 
 
 def scene_obs_from_symbolic(sym: Symbolic, rng: np.random.Generator, jitter: bool = False) -> np.ndarray:
-    """(24,) scene_obs realising sym (calvin.md 2.3: slider left 0.28, drawer open 0.22, bulb on
+    """(24,) scene_obs realising sym (docs/calvin.md, "Scene reset from a symbolic state": slider left 0.28, drawer open 0.22, bulb on
     => switch 0.088; blocks on shuffled table spots, on the cabinet spots, yaw pi/2 +- pi/8).
 
     States without block keys (the articulated ones) draw free block poses on the desk as the

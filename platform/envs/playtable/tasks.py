@@ -1,6 +1,6 @@
 """Task oracle of the play table: CALVIN's 34 success tests on the play table's info dicts.
 
-The 34 tasks of CALVIN's `new_playtable_tasks.yaml` (calvin.md 2.1). Every success test compares
+The 34 tasks of CALVIN's `new_playtable_tasks.yaml` (docs/calvin.md, "The 34 tasks and their success tests"). Every success test compares
 `start_info` (taken when the subtask starts) with `end_info` (now), both from
 `PlayTableEnv.get_info()`: joint positions, light states, block poses and velocities, and
 contact lists of (body, link) names. CALVIN's link names are used as they are in our desk URDF
@@ -166,7 +166,7 @@ class TaskSpec:
     category: our fine task family (drawer, slider, led, lightbulb, rotate, push, lift, place,
         stack, unstack, push_into_drawer); the play-table chain mode keeps two tasks of one
         family from following each other.
-    calvin_category: CALVIN's task_categories id (1-11; calvin.md 2.2): rotate and push share
+    calvin_category: CALVIN's task_categories id (1-11; docs/calvin.md, "Symbolic state"): rotate and push share
         1, the four light tasks share 8 (platform/calvin/rules.py).
     rules: CALVIN's (condition, effect) rules of the task (platform/calvin/rules.py).
     """
@@ -197,11 +197,12 @@ class TaskSpec:
 
 
 def _specs() -> list[TaskSpec]:
-    """All 34 success tests, in CALVIN's task order (calvin.md 2.1)."""
+    """All 34 success tests, in CALVIN's task order (docs/calvin.md, "The 34 tasks and their
+    success tests")."""
     tests: dict[str, tuple[Callable[[Info, Info], bool], str]] = {}
     for c in S.BLOCKS:
         b = f"{c}_block"
-        # calvin.md 2.1: _right turns by -60 degrees, _left by +60
+        # docs/calvin.md, "The 34 tasks and their success tests": _right turns by -60 degrees, _left by +60
         tests[f"rotate_{b}_right"] = (rotate_object(b, -60), "rotate")
         tests[f"rotate_{b}_left"] = (rotate_object(b, 60), "rotate")
     for c in S.BLOCKS:

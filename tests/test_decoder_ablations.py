@@ -8,7 +8,8 @@ import dataclasses
 import pytest
 import torch
 
-from models.mdt.config import MDTConfig, TransformerConfig, config_to_dict
+from models.config import config_to_dict
+from models.mdt.config import MDTConfig, TransformerConfig
 from models.mdt.policy import MDTPolicy
 from models.mdt.transformer import MDTTransformer
 from models.policy import Goal

@@ -11,9 +11,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from models.config import config_to_dict
 from models.encoders.goal import GoalImageEncoder
 from models.encoders.text import HashedTextEncoder
-from models.mdt.config import EncoderConfig, MDTConfig, config_to_dict
+from models.mdt.config import EncoderConfig, MDTConfig
 from models.mdt.policy import MDTPolicy
 from models.policy import Goal
 from models.summary import parameter_breakdown

@@ -14,6 +14,7 @@ import math
 import pytest
 import torch
 
+from models.diffusion.config import DiffusionConfig
 from models.diffusion.sampling import (
     SAMPLERS,
     SCHEDULES,
@@ -23,7 +24,6 @@ from models.diffusion.sampling import (
     make_sigmas,
     sample,
 )
-from models.mdt.config import DiffusionConfig
 from models.mdt.policy import MDTPolicy
 from models.policy import Goal
 from tests.test_models_mdt import INSTR, make_obs, tiny_config

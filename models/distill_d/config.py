@@ -1,14 +1,17 @@
 """Distill-D configuration (paper Tab. Distill-D hyperparameters) and its named presets.
 
-The diffusion section is MDT's own dataclass: same continuous-time EDM, noise density, sigma
-range, exponential schedule and DDIM sampler as MDT (paper: "to guarantee a fair comparison").
+The diffusion section is MDT's own dataclass (models.diffusion.config): same continuous-time
+EDM, noise density, sigma range, exponential schedule and DDIM sampler as MDT (paper: "to
+guarantee a fair comparison").
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from models.mdt.config import DiffusionConfig, EncoderConfig, _check, check_io_sizes, nest_sections
+from models.config import PolicyIOConfig, check, check_at_least
+from models.diffusion.config import DiffusionConfig
+from models.mdt.config import EncoderConfig
 
 
 @dataclass
@@ -24,30 +27,26 @@ class UNetConfig:
 
     def __post_init__(self) -> None:
         self.down_dims = tuple(self.down_dims)
-        _check(len(self.down_dims) >= 1 and all(isinstance(d, int) and d >= 1 for d in self.down_dims),
-               "unet.down_dims", self.down_dims, "must be a non-empty list of ints >= 1")
-        _check(all(d % self.n_groups == 0 for d in self.down_dims), "unet.down_dims", self.down_dims,
-               f"every width must be divisible by n_groups={self.n_groups}")
-        _check(self.step_embed_dim >= 2, "unet.step_embed_dim", self.step_embed_dim, "must be >= 2")
-        _check(self.kernel_size >= 1 and self.kernel_size % 2 == 1, "unet.kernel_size", self.kernel_size,
-               "must be an odd int >= 1")
-        _check(self.n_groups >= 1, "unet.n_groups", self.n_groups, "must be >= 1")
+        check(len(self.down_dims) >= 1 and all(isinstance(d, int) and d >= 1 for d in self.down_dims),
+              "unet.down_dims", self.down_dims, "must be a non-empty list of ints >= 1")
+        check(all(d % self.n_groups == 0 for d in self.down_dims), "unet.down_dims", self.down_dims,
+              f"every width must be divisible by n_groups={self.n_groups}")
+        check_at_least(self, "unet", ("step_embed_dim",), 2)
+        check(self.kernel_size >= 1 and self.kernel_size % 2 == 1, "unet.kernel_size", self.kernel_size,
+              "must be an odd int >= 1")
+        check_at_least(self, "unet", ("n_groups",), 1)
 
 
 @dataclass
-class DistillDConfig:
-    """Everything that defines a Distill-D policy."""
+class DistillDConfig(PolicyIOConfig):
+    """Everything that defines a Distill-D policy.
 
-    action_dim: int = 7
+    use_proprio: as for MDT, off in the paper preset; on (smoke preset), the normalised
+    robot_obs is appended to the FiLM condition (Chi et al. concatenate low-dim observations
+    the same way).
+    """
+
     action_chunk: int = 8  # T, paper Tab. Distill-D "Action Chunk Size" 8
-    image_size_static: int = 224
-    image_size_gripper: int = 84
-    # as for MDT: off in the paper preset; the smoke preset appends normalised robot_obs to the
-    # FiLM condition (Chi et al. concatenate low-dim observations the same way)
-    use_proprio: bool = False
-    proprio_dim: int = 15
-    aug_shift_static: int = 10  # DrQ random shift, same augmentation as MDT
-    aug_shift_gripper: int = 4
     # paper: ResNet-18 image features; 512 = a ResNet-18's final width, the paper's feature size
     obs_feature_dim: int = 512
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
@@ -55,11 +54,11 @@ class DistillDConfig:
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
     def __post_init__(self) -> None:
-        nest_sections(self)
-        check_io_sizes(self, ("obs_feature_dim",))
+        super().__post_init__()
+        check_at_least(self, "", ("obs_feature_dim",), 1)
         factor = 2 ** (len(self.unet.down_dims) - 1)  # the U-Net halves T at every level but the last
-        _check(self.action_chunk % factor == 0, "action_chunk", self.action_chunk,
-               f"must be divisible by {factor} for {len(self.unet.down_dims)} U-Net levels")
+        check(self.action_chunk % factor == 0, "action_chunk", self.action_chunk,
+              f"must be divisible by {factor} for {len(self.unet.down_dims)} U-Net levels")
 
     @property
     def global_cond_dim(self) -> int:

@@ -1,52 +1,24 @@
 """MDT configuration: nested dataclasses that validate themselves, and the named presets.
 
-Fields are plain int/float/bool/str/tuple so a YAML loader can fill them; nested sections may
-also be given as dicts (converted in __post_init__).
+The input/output fields, the validators and the section nesting are models.config's, the
+diffusion section is models.diffusion.config's; MT-ACT and Distill-D reuse the encoder and MGF
+sections defined here.
 """
 
 from __future__ import annotations
 
-from dataclasses import MISSING, dataclass, field, fields, is_dataclass
-from typing import Any, ClassVar
+from dataclasses import dataclass, field
 
-from models.diffusion.sampling import SAMPLERS, SCHEDULES
-
-
-def _check(ok: bool, name: str, value: Any, why: str) -> None:
-    """Raise ValueError naming the field and its value unless ok."""
-    if not ok:
-        raise ValueError(f"{name}={value!r}: {why}")
-
-
-def _nested(obj: Any, name: str, cls: type) -> None:
-    """Turn a dict-valued nested section into its dataclass (for YAML-filled configs)."""
-    value = getattr(obj, name)
-    if isinstance(value, dict):
-        known = {f.name for f in fields(cls)}
-        unknown = set(value) - known
-        _check(not unknown, f"{name}", sorted(unknown), f"unknown keys for {cls.__name__}")
-        setattr(obj, name, cls(**value))
-    elif not isinstance(value, cls):
-        raise ValueError(f"{name}={value!r}: expected {cls.__name__} or dict")
-
-
-def nest_sections(obj: Any) -> None:
-    """_nested for every section of a config dataclass: each field whose default is a
-    dataclass (its type is read off the default, so no section is listed twice)."""
-    for f in fields(obj):
-        if f.default_factory is not MISSING:
-            cls = type(f.default_factory())
-            if is_dataclass(cls):
-                _nested(obj, f.name, cls)
-
-
-def check_io_sizes(cfg: Any, extra_positive: tuple[str, ...] = ()) -> None:
-    """Validate the input/output sizes every policy config shares (chunk, images, proprio, shift)."""
-    for name in ("action_dim", "action_chunk", "image_size_static", "image_size_gripper",
-                 "proprio_dim", *extra_positive):
-        _check(getattr(cfg, name) >= 1, name, getattr(cfg, name), "must be >= 1")
-    for name in ("aug_shift_static", "aug_shift_gripper"):
-        _check(getattr(cfg, name) >= 0, name, getattr(cfg, name), "must be >= 0")
+from models.config import (
+    PolicyIOConfig,
+    check,
+    check_at_least,
+    check_choice,
+    check_divisible_by_heads,
+    check_dropouts,
+    check_positive,
+)
+from models.diffusion.config import DiffusionConfig
 
 
 @dataclass
@@ -75,19 +47,14 @@ class EncoderConfig:
     lang_buckets: int = 8192  # hash buckets of the built-in text encoder
 
     def __post_init__(self) -> None:
-        _check(self.resnet_base_width >= 1, "encoder.resnet_base_width", self.resnet_base_width, "must be >= 1")
-        _check(self.pooling in ("spatial_softmax", "avg"), "encoder.pooling", self.pooling,
-               "must be 'spatial_softmax' or 'avg'")
-        _check(self.goal_encoder in ("resnet", "shared", "clip"), "encoder.goal_encoder",
-               self.goal_encoder, "must be 'resnet', 'shared' or 'clip'")
-        _check(self.lang_encoder in ("hashed", "clip", "precomputed"), "encoder.lang_encoder",
-               self.lang_encoder, "must be 'hashed', 'clip' or 'precomputed'")
+        check_at_least(self, "encoder", ("resnet_base_width",), 1)
+        check_choice(self, "encoder", "pooling", ("spatial_softmax", "avg"))
+        check_choice(self, "encoder", "goal_encoder", ("resnet", "shared", "clip"))
+        check_choice(self, "encoder", "lang_encoder", ("hashed", "clip", "precomputed"))
         for name in ("clip_vision_path", "clip_text_path"):
-            _check(isinstance(getattr(self, name), str), f"encoder.{name}", getattr(self, name),
-                   "must be a str (a local directory)")
-        _check(self.goal_dim >= 1, "encoder.goal_dim", self.goal_dim, "must be >= 1")
-        _check(self.lang_dim >= 1, "encoder.lang_dim", self.lang_dim, "must be >= 1")
-        _check(self.lang_buckets >= 1, "encoder.lang_buckets", self.lang_buckets, "must be >= 1")
+            check(isinstance(getattr(self, name), str), f"encoder.{name}", getattr(self, name),
+                  "must be a str (a local directory)")
+        check_at_least(self, "encoder", ("goal_dim", "lang_dim", "lang_buckets"), 1)
 
 
 @dataclass
@@ -122,72 +89,13 @@ class TransformerConfig:
     architecture: str = "encoder_decoder"
 
     def __post_init__(self) -> None:
-        for name in ("dim", "n_heads", "mlp_ratio"):
-            _check(getattr(self, name) >= 1, f"transformer.{name}", getattr(self, name), "must be >= 1")
-        for name in ("n_enc_layers", "n_dec_layers"):
-            _check(getattr(self, name) >= 0, f"transformer.{name}", getattr(self, name), "must be >= 0")
-        _check(self.dim % self.n_heads == 0, "transformer.dim", self.dim,
-               f"must be divisible by n_heads={self.n_heads}")
-        for name in ("attn_dropout", "resid_dropout", "mlp_dropout", "embed_dropout"):
-            v = getattr(self, name)
-            _check(0.0 <= v < 1.0, f"transformer.{name}", v, "must be in [0, 1)")
-        _check(self.adaln_modulation in ("dit", "authors"), "transformer.adaln_modulation",
-               self.adaln_modulation, "must be 'dit' or 'authors'")
-        _check(self.noise_conditioning in ("adaln", "token"), "transformer.noise_conditioning",
-               self.noise_conditioning, "must be 'adaln' or 'token'")
-        _check(self.architecture in ("encoder_decoder", "encoder_free"), "transformer.architecture",
-               self.architecture, "must be 'encoder_decoder' or 'encoder_free'")
-
-
-@dataclass
-class DiffusionConfig:
-    """EDM diffusion settings (paper Sec. score-based policy and App. Tab. hyperparameters)."""
-
-    sigma_data: float = 0.5
-    sigma_min: float = 0.001  # training truncation and default sampling sigma_min
-    sigma_max: float = 80.0
-    # sampling sigma_min: paper 0.001 (default); the authors' standalone eval uses 1.0
-    sampling_sigma_min: float = 0.001
-    sampling_steps: int = 10  # paper Tab. hyperparameters "Sampling Steps 10"
-    # where sampling starts; None: sigma_max (paper and authors: 80)
-    sampling_sigma_max: float | None = None
-    # paper Tab. hyperparameters "Sampler DDIM" (default); also euler (= DDIM in exact
-    # arithmetic for EDM's sigma(t) = t, Karras et al. 2022 Sec. 3), heun, dpmpp_2m
-    sampler: str = "ddim"
-    # paper Tab. hyperparameters "Time steps Exponential" (default); or karras (EDM Eq. 5)
-    schedule: str = "exponential"
-    karras_rho: float = 7.0  # rho of the karras schedule (EDM's 7)
-    # log-logistic density of ln(sigma): loc = ln(sigma_data) (authors), scale 0.5
-    density_scale: float = 0.5
-
-    # fields that only change sampling: a checkpoint may be evaluated with other values
-    EVAL_TIME_FIELDS: ClassVar[tuple[str, ...]] = (
-        "sampling_sigma_min", "sampling_steps", "sampling_sigma_max", "sampler", "schedule",
-        "karras_rho",
-    )
-
-    def __post_init__(self) -> None:
-        _check(self.sigma_data > 0, "diffusion.sigma_data", self.sigma_data, "must be > 0")
-        _check(self.sigma_min > 0, "diffusion.sigma_min", self.sigma_min, "must be > 0")
-        _check(self.sigma_max > self.sigma_min, "diffusion.sigma_max", self.sigma_max,
-               f"must be > sigma_min={self.sigma_min}")
-        _check(self.sampling_sigma_max is None or self.sampling_sigma_max > 0,
-               "diffusion.sampling_sigma_max", self.sampling_sigma_max, "must be > 0 or null")
-        top = self.start_sigma
-        _check(0 < self.sampling_sigma_min <= top, "diffusion.sampling_sigma_min",
-               self.sampling_sigma_min, f"must be in (0, sampling sigma_max={top}]")
-        _check(self.sampling_steps >= 1, "diffusion.sampling_steps", self.sampling_steps, "must be >= 1")
-        _check(self.sampler in SAMPLERS, "diffusion.sampler", self.sampler,
-               f"must be one of {', '.join(SAMPLERS)}")
-        _check(self.schedule in SCHEDULES, "diffusion.schedule", self.schedule,
-               f"must be one of {', '.join(SCHEDULES)}")
-        _check(self.karras_rho > 0, "diffusion.karras_rho", self.karras_rho, "must be > 0")
-        _check(self.density_scale > 0, "diffusion.density_scale", self.density_scale, "must be > 0")
-
-    @property
-    def start_sigma(self) -> float:
-        """The sigma sampling starts from: sampling_sigma_max, else sigma_max."""
-        return self.sigma_max if self.sampling_sigma_max is None else self.sampling_sigma_max
+        check_at_least(self, "transformer", ("dim", "n_heads", "mlp_ratio"), 1)
+        check_at_least(self, "transformer", ("n_enc_layers", "n_dec_layers"), 0)
+        check_divisible_by_heads(self, "transformer")
+        check_dropouts(self, "transformer", ("attn_dropout", "resid_dropout", "mlp_dropout", "embed_dropout"))
+        check_choice(self, "transformer", "adaln_modulation", ("dit", "authors"))
+        check_choice(self, "transformer", "noise_conditioning", ("adaln", "token"))
+        check_choice(self, "transformer", "architecture", ("encoder_decoder", "encoder_free"))
 
 
 @dataclass
@@ -208,16 +116,15 @@ class MGFConfig:
     norm_pixel_loss: bool = True
 
     def __post_init__(self) -> None:
-        _check(self.weight >= 0, "mgf.weight", self.weight, "must be >= 0")
-        _check(self.foresight >= 1, "mgf.foresight", self.foresight, "must be >= 1")
-        _check(self.patch_size >= 1, "mgf.patch_size", self.patch_size, "must be >= 1")
-        _check(self.image_size >= self.patch_size and self.image_size % self.patch_size == 0,
-               "mgf.image_size", self.image_size, f"must be a multiple of patch_size={self.patch_size}")
-        _check(self.dim >= 1 and self.dim % self.n_heads == 0, "mgf.dim", self.dim,
-               f"must be >= 1 and divisible by n_heads={self.n_heads}")
-        _check(self.n_layers >= 0, "mgf.n_layers", self.n_layers, "must be >= 0")
-        _check(self.mlp_ratio >= 1, "mgf.mlp_ratio", self.mlp_ratio, "must be >= 1")
-        _check(0.0 < self.mask_ratio <= 1.0, "mgf.mask_ratio", self.mask_ratio, "must be in (0, 1]")
+        check_at_least(self, "mgf", ("weight",), 0)
+        check_at_least(self, "mgf", ("foresight", "patch_size"), 1)
+        check(self.image_size >= self.patch_size and self.image_size % self.patch_size == 0,
+              "mgf.image_size", self.image_size, f"must be a multiple of patch_size={self.patch_size}")
+        check_at_least(self, "mgf", ("dim",), 1)
+        check_divisible_by_heads(self, "mgf")
+        check_at_least(self, "mgf", ("n_layers",), 0)
+        check_at_least(self, "mgf", ("mlp_ratio",), 1)
+        check(0.0 < self.mask_ratio <= 1.0, "mgf.mask_ratio", self.mask_ratio, "must be in (0, 1]")
 
 
 @dataclass
@@ -231,26 +138,18 @@ class CLAConfig:
     init_temperature: float = 0.07
 
     def __post_init__(self) -> None:
-        _check(self.weight >= 0, "cla.weight", self.weight, "must be >= 0")
-        _check(self.token_index >= 0, "cla.token_index", self.token_index, "must be >= 0")
-        _check(self.init_temperature > 0, "cla.init_temperature", self.init_temperature, "must be > 0")
+        check_at_least(self, "cla", ("weight", "token_index"), 0)
+        check_positive(self, "cla", ("init_temperature",))
 
 
 @dataclass
-class MDTConfig:
-    """Everything that defines an MDT policy."""
+class MDTConfig(PolicyIOConfig):
+    """Everything that defines an MDT policy.
 
-    action_dim: int = 7
-    action_chunk: int = 10  # T, paper Tab. hyperparameters "Action Chunk Size"
-    image_size_static: int = 224
-    image_size_gripper: int = 84
-    # MDT uses no proprioception (paper); the smoke preset turns it on so that a tiny model learns
-    # in minutes (a documented deviation): one extra encoder token from normalised robot_obs
-    use_proprio: bool = False
-    proprio_dim: int = 15
-    # DrQ random-shift padding in pixels, training only (authors' transforms: 10 / 4)
-    aug_shift_static: int = 10
-    aug_shift_gripper: int = 4
+    use_proprio: MDT uses no proprioception (paper); on (smoke preset), the normalised robot_obs
+    becomes one extra encoder token.
+    """
+
     # run the transformer encoder once per chunk; False re-runs it at every denoising step
     # (the authors' behaviour), kept for benchmarking. Both give the same actions.
     cache_encoder: bool = True
@@ -267,12 +166,11 @@ class MDTConfig:
     cla: CLAConfig = field(default_factory=CLAConfig)
 
     def __post_init__(self) -> None:
-        nest_sections(self)
-        check_io_sizes(self)
-        _check(not self.action_free or self.mgf.enabled or self.cla.enabled, "action_free",
-               self.action_free, "needs mgf.enabled or cla.enabled (no loss is left otherwise)")
-        _check(self.cla.token_index < self.n_encoder_tokens, "cla.token_index", self.cla.token_index,
-               f"must be < number of encoder tokens ({self.n_encoder_tokens})")
+        super().__post_init__()
+        check(not self.action_free or self.mgf.enabled or self.cla.enabled, "action_free",
+              self.action_free, "needs mgf.enabled or cla.enabled (no loss is left otherwise)")
+        check(self.cla.token_index < self.n_encoder_tokens, "cla.token_index", self.cla.token_index,
+              f"must be < number of encoder tokens ({self.n_encoder_tokens})")
 
     @property
     def n_encoder_tokens(self) -> int:
@@ -324,17 +222,7 @@ def paper_clip_config(clip_vision_path: str = "", clip_text_path: str = "") -> M
 PRESETS = {"paper": paper_config, "paper_clip": paper_clip_config, "smoke": smoke_config}
 
 
-def config_to_dict(cfg: Any) -> dict:
-    """A nested plain dict of a config dataclass (for logging or YAML)."""
-    out = {}
-    for f in fields(cfg):
-        v = getattr(cfg, f.name)
-        out[f.name] = config_to_dict(v) if is_dataclass(v) else v
-    return out
-
-
 __all__ = [
-    "check_io_sizes",
-    "EncoderConfig", "TransformerConfig", "DiffusionConfig", "MGFConfig", "CLAConfig",
-    "MDTConfig", "PRESETS", "paper_config", "paper_clip_config", "smoke_config", "config_to_dict",
+    "EncoderConfig", "TransformerConfig", "MGFConfig", "CLAConfig",
+    "MDTConfig", "PRESETS", "paper_config", "paper_clip_config", "smoke_config",
 ]

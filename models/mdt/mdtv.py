@@ -24,15 +24,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from models.config import check, check_at_least, check_choice, check_divisible_by_heads
 from models.encoders.perceiver import PerceiverResampler
 from models.encoders.resnet import IMAGE_MEAN, IMAGE_STD
 from models.encoders.vit import ViTTokenEncoder, load_vit_weights
-from models.mdt.config import (
-    EncoderConfig,
-    MDTConfig,
-    TransformerConfig,
-    _check,
-)
+from models.mdt.config import EncoderConfig, MDTConfig, TransformerConfig
 from models.mdt.config import smoke_config as mdt_smoke_config
 from models.mdt.policy import MDTPolicy
 from models.mdt.pooling import MAPPooling
@@ -67,17 +63,14 @@ class TokenEncoderConfig:
     save_weights: bool = True
 
     def __post_init__(self) -> None:
-        _check(self.kind in ("vit", "voltron"), "token_encoder.kind", self.kind, "must be 'vit' or 'voltron'")
-        for name in ("image_size", "patch_size", "dim", "depth", "n_heads", "mlp_ratio"):
-            _check(getattr(self, name) >= 1, f"token_encoder.{name}", getattr(self, name), "must be >= 1")
-        _check(self.image_size % self.patch_size == 0, "token_encoder.image_size", self.image_size,
-               f"must be a multiple of patch_size={self.patch_size}")
-        _check(self.dim % self.n_heads == 0, "token_encoder.dim", self.dim,
-               f"must be divisible by n_heads={self.n_heads}")
-        _check(isinstance(self.weights_path, str), "token_encoder.weights_path", self.weights_path,
-               "must be a str (a local path or '')")
-        _check(self.normalization in ("imagenet", "authors"), "token_encoder.normalization",
-               self.normalization, "must be 'imagenet' or 'authors'")
+        check_choice(self, "token_encoder", "kind", ("vit", "voltron"))
+        check_at_least(self, "token_encoder", ("image_size", "patch_size", "dim", "depth", "n_heads", "mlp_ratio"), 1)
+        check(self.image_size % self.patch_size == 0, "token_encoder.image_size", self.image_size,
+              f"must be a multiple of patch_size={self.patch_size}")
+        check_divisible_by_heads(self, "token_encoder")
+        check(isinstance(self.weights_path, str), "token_encoder.weights_path", self.weights_path,
+              "must be a str (a local path or '')")
+        check_choice(self, "token_encoder", "normalization", ("imagenet", "authors"))
 
     @property
     def n_tokens(self) -> int:
@@ -96,8 +89,7 @@ class PerceiverConfig:
     ff_mult: int = 4
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            _check(getattr(self, f.name) >= 1, f"perceiver.{f.name}", getattr(self, f.name), "must be >= 1")
+        check_at_least(self, "perceiver", [f.name for f in fields(self)], 1)
 
 
 @dataclass
@@ -109,8 +101,7 @@ class MAPConfig:
     mlp_ratio: int = 4
 
     def __post_init__(self) -> None:
-        _check(self.n_heads >= 1, "map.n_heads", self.n_heads, "must be >= 1")
-        _check(self.mlp_ratio >= 1, "map.mlp_ratio", self.mlp_ratio, "must be >= 1")
+        check_at_least(self, "map", ("n_heads", "mlp_ratio"), 1)
 
 
 def _mdtv_transformer() -> TransformerConfig:
@@ -143,9 +134,9 @@ class MDTVConfig(MDTConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()  # nests every section, these three included
-        _check(self.cla_pooling in ("map", "token"), "cla_pooling", self.cla_pooling, "must be 'map' or 'token'")
-        _check(self.transformer.dim % self.map.n_heads == 0, "map.n_heads", self.map.n_heads,
-               f"must divide transformer.dim={self.transformer.dim}")
+        check_choice(self, "", "cla_pooling", ("map", "token"))
+        check(self.transformer.dim % self.map.n_heads == 0, "map.n_heads", self.map.n_heads,
+              f"must divide transformer.dim={self.transformer.dim}")
 
     @property
     def n_encoder_tokens(self) -> int:

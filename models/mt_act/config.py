@@ -15,7 +15,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from models.mdt.config import EncoderConfig, MGFConfig, _check, check_io_sizes, nest_sections
+from models.config import (
+    PolicyIOConfig,
+    check_at_least,
+    check_choice,
+    check_divisible_by_heads,
+    check_dropouts,
+)
+from models.mdt.config import EncoderConfig, MGFConfig
 
 
 @dataclass
@@ -36,17 +43,10 @@ class ACTTransformerConfig:
     image_tokens: str = "feature_map"
 
     def __post_init__(self) -> None:
-        for name in ("dim", "n_heads", "ff_dim"):
-            _check(getattr(self, name) >= 1, f"transformer.{name}", getattr(self, name), "must be >= 1")
-        for name in ("n_enc_layers", "n_dec_layers"):
-            _check(getattr(self, name) >= 1, f"transformer.{name}", getattr(self, name), "must be >= 1")
-        _check(self.dim % self.n_heads == 0, "transformer.dim", self.dim,
-               f"must be divisible by n_heads={self.n_heads}")
-        for name in ("attn_dropout", "resid_dropout", "mlp_dropout"):
-            v = getattr(self, name)
-            _check(0.0 <= v < 1.0, f"transformer.{name}", v, "must be in [0, 1)")
-        _check(self.image_tokens in ("feature_map", "pooled"), "transformer.image_tokens",
-               self.image_tokens, "must be 'feature_map' or 'pooled'")
+        check_at_least(self, "transformer", ("dim", "n_heads", "ff_dim", "n_enc_layers", "n_dec_layers"), 1)
+        check_divisible_by_heads(self, "transformer")
+        check_dropouts(self, "transformer", ("attn_dropout", "resid_dropout", "mlp_dropout"))
+        check_choice(self, "transformer", "image_tokens", ("feature_map", "pooled"))
 
 
 @dataclass
@@ -61,12 +61,10 @@ class CVAEConfig:
     mlp_ratio: int = 4
 
     def __post_init__(self) -> None:
-        _check(self.latent_dim >= 1, "cvae.latent_dim", self.latent_dim, "must be >= 1")
-        _check(self.kl_weight >= 0, "cvae.kl_weight", self.kl_weight, "must be >= 0")
-        _check(self.n_layers >= 1, "cvae.n_layers", self.n_layers, "must be >= 1")
-        _check(self.mlp_ratio >= 1, "cvae.mlp_ratio", self.mlp_ratio, "must be >= 1")
-        _check(self.dim >= 1 and self.dim % self.n_heads == 0, "cvae.dim", self.dim,
-               f"must be >= 1 and divisible by n_heads={self.n_heads}")
+        check_at_least(self, "cvae", ("latent_dim",), 1)
+        check_at_least(self, "cvae", ("kl_weight",), 0)
+        check_at_least(self, "cvae", ("n_layers", "mlp_ratio", "dim"), 1)
+        check_divisible_by_heads(self, "cvae")
 
 
 def _mgf_off() -> MGFConfig:
@@ -75,27 +73,17 @@ def _mgf_off() -> MGFConfig:
 
 
 @dataclass
-class MTACTConfig:
-    """Everything that defines an MT-ACT policy."""
+class MTACTConfig(PolicyIOConfig):
+    """Everything that defines an MT-ACT policy.
 
-    action_dim: int = 7
-    action_chunk: int = 10  # T, paper Tab. hyperparameters "Action Chunk Size" 10
-    image_size_static: int = 224
-    image_size_gripper: int = 84
-    # off in the paper preset as for MDT; the smoke preset adds a proprio token (documented
-    # deviation, same as MDT smoke) that the CVAE encoder also sees, as ACT's joint token
-    use_proprio: bool = False
-    proprio_dim: int = 15
-    aug_shift_static: int = 10  # DrQ random shift, same augmentation as MDT
-    aug_shift_gripper: int = 4
+    use_proprio: off in the paper preset as for MDT; on (smoke preset), a proprio token that
+    the CVAE encoder also sees, as ACT's joint token.
+    """
+
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     transformer: ACTTransformerConfig = field(default_factory=ACTTransformerConfig)
     cvae: CVAEConfig = field(default_factory=CVAEConfig)
     mgf: MGFConfig = field(default_factory=_mgf_off)
-
-    def __post_init__(self) -> None:
-        nest_sections(self)
-        check_io_sizes(self)
 
 
 def paper_config() -> MTACTConfig:

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from models.config import PolicyIOConfig
+
 
 @dataclass
 class Observation:
@@ -53,6 +55,32 @@ class PlayBatch:
 
     vis: TrainBatch  # windows from all play data (image goals)
     lang: TrainBatch | None = None  # language-labelled windows (both goal kinds)
+
+    def parts(self) -> list[TrainBatch]:
+        """[vis] or [vis, lang]: the batches whose losses a training step averages."""
+        if self.lang is not None and self.lang.lang is None:
+            raise ValueError("PlayBatch.lang needs TrainBatch.lang instructions")
+        return [self.vis] + ([self.lang] if self.lang is not None else [])
+
+
+def cat_observations(observations: list[Observation]) -> Observation:
+    """Concatenate observations along the batch, so that one encoder pass serves every part.
+
+    Exact: the image encoders normalise per sample (GroupNorm), so no sample sees another.
+    """
+    if len(observations) == 1:
+        return observations[0]
+    robot = [o.robot_obs for o in observations]
+    return Observation(
+        rgb_static=torch.cat([o.rgb_static for o in observations]),
+        rgb_gripper=torch.cat([o.rgb_gripper for o in observations]),
+        robot_obs=None if any(r is None for r in robot) else torch.cat(robot),
+    )
+
+
+def part_means(per_sample: torch.Tensor, sizes: list[int]) -> torch.Tensor:
+    """Per-sample losses (n,) of concatenated parts of `sizes` -> one mean per part (n_parts,)."""
+    return torch.stack([s.mean() for s in per_sample.split(sizes)])
 
 
 class Policy(nn.Module, ABC):
@@ -98,6 +126,14 @@ class CameraProprioPolicy(Policy):
     random shift, proprio normalisation, and storing the dataset statistics.
     """
 
+    def __init__(self, cfg: PolicyIOConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        # a module's own buffers precede its submodules' entries in state_dict, so registering
+        # them here, before a subclass builds its networks, keeps the checkpoint key order
+        self.register_buffer("robot_obs_mean", torch.zeros(cfg.proprio_dim))
+        self.register_buffer("robot_obs_std", torch.ones(cfg.proprio_dim))
+
     def _image(self, images: torch.Tensor, size: int, pad: int) -> torch.Tensor:
         """uint8 (B, H, W, 3) -> normalised (B, 3, size, size), random-shifted in training only."""
         from models.encoders.resnet import preprocess_images, random_shift
@@ -112,7 +148,20 @@ class CameraProprioPolicy(Policy):
         r = robot_obs.to(self.robot_obs_mean.device, torch.float32)
         return (r - self.robot_obs_mean) / self.robot_obs_std.clamp_min(1e-6)
 
+    def _start_noise(self, noise: torch.Tensor | None, batch_size: int) -> torch.Tensor:
+        """A sampler's start (B, T, A): `noise` as float32 on the policy's device, else N(0, I)."""
+        device = self.robot_obs_mean.device
+        if noise is None:
+            noise = torch.randn(batch_size, self.cfg.action_chunk, self.cfg.action_dim, device=device)
+        return noise.to(device, torch.float32)
+
     def set_normalization(self, stats: dict) -> None:
         """Store robot_obs mean/std as buffers; stats = {"robot_obs": {"mean": [...], "std": [...]}}."""
         copy_robot_obs_stats(stats, self.robot_obs_mean, self.robot_obs_std)
+
+
+__all__ = [
+    "Observation", "Goal", "TrainBatch", "PlayBatch", "Policy", "cat_observations", "part_means",
+    "copy_robot_obs_stats", "CameraProprioPolicy",
+]
 

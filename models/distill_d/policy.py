@@ -22,16 +22,21 @@ from models.distill_d.unet import ConditionalUnet1D
 from models.encoders.goal import GoalImageEncoder
 from models.encoders.resnet import ResNet18
 from models.encoders.text import HashedTextEncoder
-from models.mdt.policy import _cat_obs  # batch concatenation shared with MDT (exact, per sample)
-from models.policy import CameraProprioPolicy, Goal, Observation, PlayBatch, TrainBatch
+from models.policy import (
+    CameraProprioPolicy,
+    Goal,
+    Observation,
+    PlayBatch,
+    cat_observations,
+    part_means,
+)
 
 
 class DistillDPolicy(CameraProprioPolicy):
     """Distill-D: [ResNet features, goal embedding (, proprio)] --FiLM--> U-Net denoiser."""
 
     def __init__(self, cfg: DistillDConfig) -> None:
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         e, u = cfg.encoder, cfg.unet
         self.static_encoder = ResNet18(cfg.obs_feature_dim, e.resnet_base_width, e.pooling)
         self.gripper_encoder = ResNet18(cfg.obs_feature_dim, e.resnet_base_width, e.pooling)
@@ -48,8 +53,6 @@ class DistillDPolicy(CameraProprioPolicy):
             cfg.action_dim, cfg.global_cond_dim, u.down_dims, u.step_embed_dim, u.kernel_size,
             u.n_groups, u.cond_predict_scale,
         )
-        self.register_buffer("robot_obs_mean", torch.zeros(cfg.proprio_dim))
-        self.register_buffer("robot_obs_std", torch.ones(cfg.proprio_dim))
 
     # ----- inputs -----------------------------------------------------------------------------
 
@@ -61,10 +64,7 @@ class DistillDPolicy(CameraProprioPolicy):
             self.gripper_encoder(self._image(obs.rgb_gripper, c.image_size_gripper, c.aug_shift_gripper)),
         ]
         if c.use_proprio:
-            if obs.robot_obs is None:
-                raise ValueError("use_proprio=True needs Observation.robot_obs")
-            r = obs.robot_obs.to(self.robot_obs_mean.device, torch.float32)
-            feats.append((r - self.robot_obs_mean) / self.robot_obs_std.clamp_min(1e-6))
+            feats.append(self._norm_robot_obs(obs.robot_obs))
         return torch.cat(feats, dim=-1)
 
     def _goal_image(self, images: torch.Tensor) -> torch.Tensor:
@@ -88,12 +88,10 @@ class DistillDPolicy(CameraProprioPolicy):
     def compute_loss(self, batch: PlayBatch) -> tuple[torch.Tensor, dict[str, float]]:
         """EDM score-matching loss (paper Eq. SM loss) per batch present, averaged over batches."""
         d = self.cfg.diffusion
-        parts: list[TrainBatch] = [batch.vis] + ([batch.lang] if batch.lang is not None else [])
-        if batch.lang is not None and batch.lang.lang is None:
-            raise ValueError("PlayBatch.lang needs TrainBatch.lang instructions")
+        parts = batch.parts()
         sizes = [p.actions.shape[0] for p in parts]
         device = self.robot_obs_mean.device
-        obs_feat = self._obs_features(_cat_obs([p.obs for p in parts]))  # one ResNet pass
+        obs_feat = self._obs_features(cat_observations([p.obs for p in parts]))  # one ResNet pass
         goals = [self._goal_image(batch.vis.goal_rgb_static)]
         if batch.lang is not None:
             goals.append(self._goal_lang(batch.lang.lang))
@@ -106,7 +104,7 @@ class DistillDPolicy(CameraProprioPolicy):
             lambda x_in, c_noise: self.unet(x_in, c_noise, cond),
             actions, sigma, torch.randn_like(actions), d.sigma_data, reduction="none",
         )
-        sm_parts = torch.stack([s.mean() for s in sm.split(sizes)])
+        sm_parts = part_means(sm, sizes)
         total = sm_parts.sum() / len(parts)
         return total, {"loss_sm": float(sm_parts.mean().detach()), "loss": float(total.detach())}
 
@@ -120,17 +118,16 @@ class DistillDPolicy(CameraProprioPolicy):
 
         The condition vector is computed once per chunk; the sampling steps run the U-Net only.
         """
-        c, d = self.cfg, self.cfg.diffusion
+        d = self.cfg.diffusion
         device = self.robot_obs_mean.device
         obs_feat = self._obs_features(obs)
         goal_emb = self._goal_lang(goal.lang) if goal.lang is not None else self._goal_image(goal.rgb_static)
         cond = self._cond(obs_feat, goal_emb)
-        if noise is None:
-            noise = torch.randn(cond.shape[0], c.action_chunk, c.action_dim, device=device)
+        noise = self._start_noise(noise, cond.shape[0])
         # the sampler, schedule and sigma range of cfg.diffusion, as for MDT (default DDIM)
         sigmas = make_sigmas(d.schedule, d.sampling_steps, d.sampling_sigma_min, d.start_sigma,
                              rho=d.karras_rho, device=device)
-        x = noise.to(device, torch.float32) * sigmas[0]
+        x = noise * sigmas[0]
 
         def denoiser(x_t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
             return edm_denoise(lambda x_in, c_noise: self.unet(x_in, c_noise, cond), x_t, s, d.sigma_data)

@@ -21,27 +21,22 @@ from models.mdt.cla import CLAHead
 from models.mdt.config import MDTConfig
 from models.mdt.mgf import MGFHead
 from models.mdt.transformer import MDTTransformer
-from models.policy import CameraProprioPolicy, Goal, Observation, PlayBatch, TrainBatch
-
-
-def _cat_obs(observations: list[Observation]) -> Observation:
-    """Concatenate observations along the batch (GroupNorm is per sample, so this is exact)."""
-    if len(observations) == 1:
-        return observations[0]
-    robot = [o.robot_obs for o in observations]
-    return Observation(
-        rgb_static=torch.cat([o.rgb_static for o in observations]),
-        rgb_gripper=torch.cat([o.rgb_gripper for o in observations]),
-        robot_obs=None if any(r is None for r in robot) else torch.cat(robot),
-    )
+from models.policy import (
+    CameraProprioPolicy,
+    Goal,
+    Observation,
+    PlayBatch,
+    TrainBatch,
+    cat_observations,
+    part_means,
+)
 
 
 class MDTPolicy(CameraProprioPolicy):
     """MDT: ResNet state tokens + goal token -> transformer encoder -> adaLN diffusion decoder."""
 
     def __init__(self, cfg: MDTConfig) -> None:
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         e, t = cfg.encoder, cfg.transformer
         self._build_obs_encoders()
         self.goal_encoder: nn.Module | None = None  # "shared": the static-camera ResNet
@@ -76,8 +71,6 @@ class MDTPolicy(CameraProprioPolicy):
             if m.enabled else None
         )
         self.cla = CLAHead(cfg.cla.init_temperature) if cfg.cla.enabled else None
-        self.register_buffer("robot_obs_mean", torch.zeros(cfg.proprio_dim))
-        self.register_buffer("robot_obs_std", torch.ones(cfg.proprio_dim))
 
     def _build_obs_encoders(self) -> None:
         """One trainable ResNet-18 per camera (MDT); MDT-V overrides (frozen encoder + Perceiver)."""
@@ -158,7 +151,7 @@ class MDTPolicy(CameraProprioPolicy):
                 if use_cla:
                     ctx_cla = enc(self._goal_image_token(lang.goal_rgb_static), self._obs_tokens(lang.obs), c_lang)
             return torch.cat(ctxs), ctx_cla
-        obs_tok = self._obs_tokens(_cat_obs([p.obs for p in parts]))  # (n_all, N-1, D)
+        obs_tok = self._obs_tokens(cat_observations([p.obs for p in parts]))  # (n_all, N-1, D)
         goal_imgs = [vis.goal_rgb_static] + ([lang.goal_rgb_static] if use_cla else [])
         img_goal = self._goal_image_token(torch.cat(goal_imgs))
         goals, enc_obs = [img_goal[:n_vis]], [obs_tok]
@@ -180,9 +173,7 @@ class MDTPolicy(CameraProprioPolicy):
         With fuse_batches all parts share one ResNet pass and one transformer-encoder pass.
         """
         c = self.cfg
-        parts: list[TrainBatch] = [batch.vis] + ([batch.lang] if batch.lang is not None else [])
-        if batch.lang is not None and batch.lang.lang is None:
-            raise ValueError("PlayBatch.lang needs TrainBatch.lang instructions")
+        parts = batch.parts()
         sizes = [p.actions.shape[0] for p in parts]
         n_vis, n_all = sizes[0], sum(sizes)
         use_cla = self.cla is not None and batch.lang is not None
@@ -208,16 +199,16 @@ class MDTPolicy(CameraProprioPolicy):
                 lambda x_in, c_noise: self.transformer.decode(x_in, c_noise, ctx),
                 actions, sigma, torch.randn_like(actions), d.sigma_data, reduction="none",
             )
-            sm_parts = [s.mean() for s in sm.split(sizes)]
-            total = torch.stack(sm_parts).sum()
-            logs["loss_sm"] = float(torch.stack(sm_parts).mean().detach())
+            sm_parts = part_means(sm, sizes)
+            total = sm_parts.sum()
+            logs["loss_sm"] = float(sm_parts.mean().detach())
 
         if self.mgf is not None:
             future = preprocess_images(
                 torch.cat([p.future_rgb_static for p in parts]).to(device), c.mgf.image_size
             )
             mgf, _ = self.mgf(ctx, future, reduction="none")
-            mgf_parts = torch.stack([s.mean() for s in mgf.split(sizes)])
+            mgf_parts = part_means(mgf, sizes)
             total = total + c.mgf.weight * mgf_parts.sum()
             logs["loss_mgf"] = float(mgf_parts.mean().detach())
         if use_cla:
@@ -250,12 +241,10 @@ class MDTPolicy(CameraProprioPolicy):
         device = self.robot_obs_mean.device
         obs_tok = self._obs_tokens(obs)
         goal_tok = self._goal_token(goal)
-        b = obs_tok.shape[0]
-        if noise is None:
-            noise = torch.randn(b, c.action_chunk, c.action_dim, device=device)
+        noise = self._start_noise(noise, obs_tok.shape[0])
         sigmas = make_sigmas(d.schedule, d.sampling_steps, d.sampling_sigma_min, d.start_sigma,
                              rho=d.karras_rho, device=device)
-        x = noise.to(device, torch.float32) * sigmas[0]
+        x = noise * sigmas[0]
         if c.cache_encoder and not self.transformer.encoder_needs_noise:
             context = self.transformer.encode(goal_tok, obs_tok)
 

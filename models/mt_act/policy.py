@@ -14,7 +14,6 @@ from models.encoders.goal import GoalImageEncoder
 from models.encoders.resnet import preprocess_images
 from models.encoders.text import HashedTextEncoder
 from models.mdt.mgf import MGFHead
-from models.mdt.policy import _cat_obs  # batch concatenation shared with MDT (exact, per sample)
 from models.mt_act.config import MTACTConfig
 from models.mt_act.network import (
     ACTTransformer,
@@ -24,7 +23,14 @@ from models.mt_act.network import (
     feature_map_side,
     kl_divergence,
 )
-from models.policy import CameraProprioPolicy, Goal, Observation, PlayBatch, TrainBatch
+from models.policy import (
+    CameraProprioPolicy,
+    Goal,
+    Observation,
+    PlayBatch,
+    cat_observations,
+    part_means,
+)
 
 
 def _goal_mlp(in_dim: int, dim: int) -> nn.Sequential:
@@ -36,8 +42,7 @@ class MTACTPolicy(CameraProprioPolicy):
     """MT-ACT: plain ResNet-18 image tokens + goal token + z -> encoder -> T action queries."""
 
     def __init__(self, cfg: MTACTConfig) -> None:
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         e, t, v = cfg.encoder, cfg.transformer, cfg.cvae
         # plain ResNets, not FiLM (paper appendix, Baseline Implementations: MT-ACT)
         if t.image_tokens == "feature_map":
@@ -72,8 +77,6 @@ class MTACTPolicy(CameraProprioPolicy):
                     m.mask_ratio, m.norm_pixel_loss)
             if m.enabled else None
         )
-        self.register_buffer("robot_obs_mean", torch.zeros(cfg.proprio_dim))
-        self.register_buffer("robot_obs_std", torch.ones(cfg.proprio_dim))
 
     # ----- inputs -----------------------------------------------------------------------------
 
@@ -111,12 +114,10 @@ class MTACTPolicy(CameraProprioPolicy):
         """Per batch present (vis: image goals, lang: language goals) L1 + beta KL (+ alpha L_MGF),
         averaged over the batches, as MDT averages its losses; one ResNet and encoder pass."""
         c = self.cfg
-        parts: list[TrainBatch] = [batch.vis] + ([batch.lang] if batch.lang is not None else [])
-        if batch.lang is not None and batch.lang.lang is None:
-            raise ValueError("PlayBatch.lang needs TrainBatch.lang instructions")
+        parts = batch.parts()
         sizes = [p.actions.shape[0] for p in parts]
         device = self.robot_obs_mean.device
-        state_tok, proprio = self._state_tokens(_cat_obs([p.obs for p in parts]))
+        state_tok, proprio = self._state_tokens(cat_observations([p.obs for p in parts]))
         goals = [self._goal_image_token(batch.vis.goal_rgb_static)]
         if batch.lang is not None:
             goals.append(self._goal_lang_token(batch.lang.lang))
@@ -128,8 +129,8 @@ class MTACTPolicy(CameraProprioPolicy):
         pred = self.transformer.decode(memory)
         l1 = (pred - actions).abs().flatten(1).mean(1)  # (n,)
         kl = kl_divergence(mu, logvar)  # (n,)
-        l1_parts = torch.stack([s.mean() for s in l1.split(sizes)])
-        kl_parts = torch.stack([s.mean() for s in kl.split(sizes)])
+        l1_parts = part_means(l1, sizes)
+        kl_parts = part_means(kl, sizes)
         total = (l1_parts + c.cvae.kl_weight * kl_parts).sum()
         logs: dict[str, float] = {"loss_l1": float(l1_parts.mean().detach()),
                                   "loss_kl": float(kl_parts.mean().detach())}
@@ -137,7 +138,7 @@ class MTACTPolicy(CameraProprioPolicy):
             future = torch.cat([p.future_rgb_static for p in parts]).to(device)
             future = preprocess_images(future, c.mgf.image_size)
             mgf, _ = self.mgf(memory, future, reduction="none")
-            mgf_parts = torch.stack([s.mean() for s in mgf.split(sizes)])
+            mgf_parts = part_means(mgf, sizes)
             total = total + c.mgf.weight * mgf_parts.sum()
             logs["loss_mgf"] = float(mgf_parts.mean().detach())
         total = total / len(parts)

@@ -9,14 +9,10 @@ Distill-D: "the hyperparameters for Distill-D and MDT regarding diffusion are th
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
-from models.diffusion.edm import edm_denoise, edm_loss
-from models.diffusion.noise import sample_log_logistic
-from models.diffusion.sampling import make_sigmas, sample
+from models.diffusion.action_diffusion import sample_actions, score_matching_loss, training_sigmas
 from models.distill_d.config import DistillDConfig
 from models.distill_d.unet import ConditionalUnet1D
 from models.encoders.goal import GoalImageEncoder
@@ -97,13 +93,8 @@ class DistillDPolicy(CameraProprioPolicy):
             goals.append(self._goal_lang(batch.lang.lang))
         cond = self._cond(obs_feat, torch.cat(goals))
         actions = torch.cat([p.actions for p in parts]).to(device, torch.float32)
-        sigma = sample_log_logistic(
-            sum(sizes), math.log(d.sigma_data), d.density_scale, d.sigma_min, d.sigma_max, device=device
-        )
-        sm = edm_loss(
-            lambda x_in, c_noise: self.unet(x_in, c_noise, cond),
-            actions, sigma, torch.randn_like(actions), d.sigma_data, reduction="none",
-        )
+        sigma = training_sigmas(d, sum(sizes), device)
+        sm = score_matching_loss(d, lambda x_in, c_noise: self.unet(x_in, c_noise, cond), actions, sigma)
         sm_parts = part_means(sm, sizes)
         total = sm_parts.sum() / len(parts)
         return total, {"loss_sm": float(sm_parts.mean().detach()), "loss": float(total.detach())}
@@ -118,21 +109,12 @@ class DistillDPolicy(CameraProprioPolicy):
 
         The condition vector is computed once per chunk; the sampling steps run the U-Net only.
         """
-        d = self.cfg.diffusion
-        device = self.robot_obs_mean.device
         obs_feat = self._obs_features(obs)
         goal_emb = self._goal_lang(goal.lang) if goal.lang is not None else self._goal_image(goal.rgb_static)
         cond = self._cond(obs_feat, goal_emb)
         noise = self._start_noise(noise, cond.shape[0])
         # the sampler, schedule and sigma range of cfg.diffusion, as for MDT (default DDIM)
-        sigmas = make_sigmas(d.schedule, d.sampling_steps, d.sampling_sigma_min, d.start_sigma,
-                             rho=d.karras_rho, device=device)
-        x = noise * sigmas[0]
-
-        def denoiser(x_t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-            return edm_denoise(lambda x_in, c_noise: self.unet(x_in, c_noise, cond), x_t, s, d.sigma_data)
-
-        return sample(d.sampler, denoiser, x, sigmas).clamp(-1.0, 1.0)
+        return sample_actions(self.cfg.diffusion, lambda x_in, c_noise: self.unet(x_in, c_noise, cond), noise)
 
     def reset(self) -> None:
         """No per-episode state."""

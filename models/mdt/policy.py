@@ -5,14 +5,11 @@ Shapes: B batch, T action chunk (10), A action dim (7), N encoder tokens, D mode
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
-from models.diffusion.edm import edm_c_noise, edm_denoise, edm_loss
-from models.diffusion.noise import sample_log_logistic
-from models.diffusion.sampling import make_sigmas, sample
+from models.diffusion.action_diffusion import sample_actions, score_matching_loss, training_sigmas
+from models.diffusion.edm import edm_c_noise
 from models.encoders.clip import CLIPImageEncoder, CLIPTextEncoder, PrecomputedTextEncoder
 from models.encoders.goal import GoalImageEncoder
 from models.encoders.resnet import ResNet18, preprocess_images
@@ -107,24 +104,6 @@ class MDTPolicy(CameraProprioPolicy):
             return self._goal_lang_token(goal.lang)
         return self._goal_image_token(goal.rgb_static)
 
-    def _denoise(self, x: torch.Tensor, sigma: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        """D(x; sigma) given the encoder output; x (B, T, A), sigma (B,), context (B, N, D)."""
-        return edm_denoise(
-            lambda x_in, c_noise: self.transformer.decode(x_in, c_noise, context),
-            x, sigma, self.cfg.diffusion.sigma_data,
-        )
-
-    def _denoise_encoding(
-        self, x: torch.Tensor, sigma: torch.Tensor, goal_tok: torch.Tensor, obs_tok: torch.Tensor
-    ) -> torch.Tensor:
-        """D(x; sigma) re-running the encoder at this step (noise-token ablation or no cache)."""
-        return edm_denoise(
-            lambda x_in, c_noise: self.transformer.decode(
-                x_in, c_noise, self.transformer.encode(goal_tok, obs_tok, c_noise)
-            ),
-            x, sigma, self.cfg.diffusion.sigma_data,
-        )
-
     # ----- training ---------------------------------------------------------------------------
 
     def _encode_windows(
@@ -179,12 +158,7 @@ class MDTPolicy(CameraProprioPolicy):
         use_cla = self.cla is not None and batch.lang is not None
         device = self.robot_obs_mean.device
 
-        d = c.diffusion
-        sigma = sample_log_logistic(
-            # loc = ln(sigma_data) (authors' loglogistic density)
-            n_all, math.log(d.sigma_data), d.density_scale, d.sigma_min, d.sigma_max,
-            device=device,
-        )
+        sigma = training_sigmas(c.diffusion, n_all, device)
         # noise-token ablation: the encoder sees each window's sigma; its output then also feeds
         # MGF and CLA (the noise token is last, so CLA's token_index keeps its meaning)
         c_noise = edm_c_noise(sigma) if self.transformer.encoder_needs_noise else None
@@ -195,9 +169,8 @@ class MDTPolicy(CameraProprioPolicy):
             total = ctx.new_zeros(())
         else:
             actions = torch.cat([p.actions for p in parts]).to(device, torch.float32)
-            sm = edm_loss(
-                lambda x_in, c_noise: self.transformer.decode(x_in, c_noise, ctx),
-                actions, sigma, torch.randn_like(actions), d.sigma_data, reduction="none",
+            sm = score_matching_loss(
+                c.diffusion, lambda x_in, c_noise: self.transformer.decode(x_in, c_noise, ctx), actions, sigma
             )
             sm_parts = part_means(sm, sizes)
             total = sm_parts.sum()
@@ -237,25 +210,21 @@ class MDTPolicy(CameraProprioPolicy):
         cache_encoder=False re-runs it every step (authors' code), as does the noise-token
         ablation (transformer.noise_conditioning="token"), whose encoder sees sigma.
         """
-        c, d = self.cfg, self.cfg.diffusion
-        device = self.robot_obs_mean.device
         obs_tok = self._obs_tokens(obs)
         goal_tok = self._goal_token(goal)
         noise = self._start_noise(noise, obs_tok.shape[0])
-        sigmas = make_sigmas(d.schedule, d.sampling_steps, d.sampling_sigma_min, d.start_sigma,
-                             rho=d.karras_rho, device=device)
-        x = noise * sigmas[0]
-        if c.cache_encoder and not self.transformer.encoder_needs_noise:
-            context = self.transformer.encode(goal_tok, obs_tok)
+        tf = self.transformer
+        if self.cfg.cache_encoder and not tf.encoder_needs_noise:
+            context = tf.encode(goal_tok, obs_tok)
 
-            def denoiser(x_t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-                return self._denoise(x_t, s, context)
+            def net(x_in: torch.Tensor, c_noise: torch.Tensor) -> torch.Tensor:
+                return tf.decode(x_in, c_noise, context)
         else:  # the noise-token ablation's encoder depends on sigma: re-run it every step
 
-            def denoiser(x_t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-                return self._denoise_encoding(x_t, s, goal_tok, obs_tok)
+            def net(x_in: torch.Tensor, c_noise: torch.Tensor) -> torch.Tensor:
+                return tf.decode(x_in, c_noise, tf.encode(goal_tok, obs_tok, c_noise))
 
-        return sample(d.sampler, denoiser, x, sigmas).clamp(-1.0, 1.0)
+        return sample_actions(self.cfg.diffusion, net, noise)
 
     def reset(self) -> None:
         """No per-episode state: instruction embeddings are deterministic and stay cached."""

@@ -1,0 +1,56 @@
+"""EDM training and sampling of action chunks as a DiffusionConfig sets them.
+
+The one place where MDT, MDT-V and Distill-D turn their diffusion section into noise levels, a
+loss and a sampling loop (paper Tab. Distill-D: "the hyperparameters for Distill-D and MDT
+regarding diffusion are the same"). The config is read at every call, not stored, so that an
+evaluation may swap a policy's cfg.diffusion (EVAL_TIME_FIELDS) between calls.
+
+Shapes: B batch, T action chunk, A action dim; a NetFn maps (c_in x (B, T, A), c_noise (B,))
+to the raw network output F (B, T, A).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from models.diffusion.config import DiffusionConfig
+from models.diffusion.edm import NetFn, edm_denoise, edm_loss
+from models.diffusion.noise import sample_log_logistic
+from models.diffusion.sampling import make_sigmas, sample
+
+
+def training_sigmas(cfg: DiffusionConfig, n: int, device: torch.device | str | None = None) -> torch.Tensor:
+    """n training noise levels (n,) from the truncated log-logistic density of cfg."""
+    # loc = ln(sigma_data) (authors' loglogistic density)
+    return sample_log_logistic(
+        n, math.log(cfg.sigma_data), cfg.density_scale, cfg.sigma_min, cfg.sigma_max, device=device
+    )
+
+
+def score_matching_loss(
+    cfg: DiffusionConfig, net: NetFn, actions: torch.Tensor, sigma: torch.Tensor
+) -> torch.Tensor:
+    """Per-sample EDM loss (B,) of net on clean actions (B, T, A) noised to sigma (B,)."""
+    return edm_loss(net, actions, sigma, torch.randn_like(actions), cfg.sigma_data, reduction="none")
+
+
+def sampling_sigmas(cfg: DiffusionConfig, device: torch.device | str | None = None) -> torch.Tensor:
+    """(sampling_steps + 1,) sigmas of cfg's schedule, from start_sigma to sampling_sigma_min, then 0."""
+    return make_sigmas(cfg.schedule, cfg.sampling_steps, cfg.sampling_sigma_min, cfg.start_sigma,
+                       rho=cfg.karras_rho, device=device)
+
+
+def sample_actions(cfg: DiffusionConfig, net: NetFn, noise: torch.Tensor) -> torch.Tensor:
+    """Action chunks (B, T, A) in [-1, 1]: cfg's sampler from noise (B, T, A) ~ N(0, I) through
+    the EDM-preconditioned net."""
+    sigmas = sampling_sigmas(cfg, noise.device)
+
+    def denoiser(x_t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        return edm_denoise(net, x_t, s, cfg.sigma_data)
+
+    return sample(cfg.sampler, denoiser, noise * sigmas[0], sigmas).clamp(-1.0, 1.0)
+
+
+__all__ = ["training_sigmas", "score_matching_loss", "sampling_sigmas", "sample_actions"]

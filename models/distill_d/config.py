@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 from models.config import PolicyIOConfig, check, check_at_least
 from models.diffusion.config import DiffusionConfig
-from models.mdt.config import EncoderConfig
+from models.mdt.config import EncoderConfig, smoke_scale
 
 
 @dataclass
@@ -78,13 +78,8 @@ def smoke_config() -> DistillDConfig:
     features, and normalised proprio in the condition.
     """
     return DistillDConfig(
-        image_size_static=96,
-        image_size_gripper=64,
-        use_proprio=True,
-        aug_shift_static=4,
-        aug_shift_gripper=3,
+        **smoke_scale(),
         obs_feature_dim=128,
-        encoder=EncoderConfig(resnet_base_width=8, goal_dim=128, lang_dim=128),
         unet=UNetConfig(down_dims=(64, 128, 256), step_embed_dim=64),
     )
 

@@ -8,6 +8,7 @@ sections defined here.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from models.config import (
     PolicyIOConfig,
@@ -183,13 +184,10 @@ def paper_config() -> MDTConfig:
     return MDTConfig()
 
 
-def smoke_config() -> MDTConfig:
-    """A tiny MDT that learns on 2 CPU cores in minutes (96 px static, 64 px gripper, D 128).
-
-    Deviations from the paper, all for speed on 2 cores: small images and widths, 2 + 2 layers,
-    no dropout, a proprio token (use_proprio), and MGF on the 96 px static image itself.
-    """
-    return MDTConfig(
+def smoke_scale() -> dict[str, Any]:
+    """Input sizes and encoders of MDT smoke, which the baselines' smoke presets share (keyword
+    arguments of any PolicyIOConfig subclass with an encoder section)."""
+    return dict(
         image_size_static=96,
         image_size_gripper=64,
         use_proprio=True,
@@ -198,6 +196,17 @@ def smoke_config() -> MDTConfig:
         # width 8 (channels 8-64): three ResNet passes per window dominate the step on 2 cores,
         # and width 16 alone would take ~0.3 s per 32 + 32 step there
         encoder=EncoderConfig(resnet_base_width=8, goal_dim=128, lang_dim=128),
+    )
+
+
+def smoke_config() -> MDTConfig:
+    """A tiny MDT that learns on 2 CPU cores in minutes (96 px static, 64 px gripper, D 128).
+
+    Deviations from the paper, all for speed on 2 cores: small images and widths, 2 + 2 layers,
+    no dropout, a proprio token (use_proprio), and MGF on the 96 px static image itself.
+    """
+    return MDTConfig(
+        **smoke_scale(),
         transformer=TransformerConfig(
             dim=128, n_heads=4, n_enc_layers=2, n_dec_layers=2,
             attn_dropout=0.0, resid_dropout=0.0, mlp_dropout=0.0,
@@ -224,5 +233,5 @@ PRESETS = {"paper": paper_config, "paper_clip": paper_clip_config, "smoke": smok
 
 __all__ = [
     "EncoderConfig", "TransformerConfig", "MGFConfig", "CLAConfig",
-    "MDTConfig", "PRESETS", "paper_config", "paper_clip_config", "smoke_config",
+    "MDTConfig", "PRESETS", "paper_config", "paper_clip_config", "smoke_scale", "smoke_config",
 ]

@@ -22,7 +22,7 @@ from models.config import (
     check_divisible_by_heads,
     check_dropouts,
 )
-from models.mdt.config import EncoderConfig, MGFConfig
+from models.mdt.config import EncoderConfig, MGFConfig, smoke_scale
 
 
 @dataclass
@@ -98,12 +98,7 @@ def smoke_config() -> MTACTConfig:
     widths, no dropout, a proprio token; MGF (when enabled) on the 96 px static image.
     """
     return MTACTConfig(
-        image_size_static=96,
-        image_size_gripper=64,
-        use_proprio=True,
-        aug_shift_static=4,
-        aug_shift_gripper=3,
-        encoder=EncoderConfig(resnet_base_width=8, goal_dim=128, lang_dim=128),
+        **smoke_scale(),
         transformer=ACTTransformerConfig(
             dim=128, n_heads=4, n_enc_layers=2, n_dec_layers=2, ff_dim=512,
             attn_dropout=0.0, resid_dropout=0.0, mlp_dropout=0.0,

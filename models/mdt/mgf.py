@@ -9,7 +9,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from models.encoders.resnet import preprocess_images
+from models.mdt.config import MGFConfig
 from models.mdt.transformer import Block
+from models.policy import TrainBatch, part_means
 
 
 def patchify(images: torch.Tensor, patch: int) -> torch.Tensor:
@@ -129,4 +132,24 @@ class MGFHead(nn.Module):
         return masked_patch_loss(pred, target, mask, self.norm_pixel_loss, reduction), mask
 
 
-__all__ = ["patchify", "sincos_pos_embed_2d", "masked_patch_loss", "MGFHead"]
+def build_mgf_head(latent_dim: int, cfg: MGFConfig) -> MGFHead | None:
+    """The head that cfg describes over encoder tokens of width latent_dim; None when disabled."""
+    if not cfg.enabled:
+        return None
+    return MGFHead(latent_dim, cfg.image_size, cfg.patch_size, cfg.dim, cfg.n_layers, cfg.n_heads,
+                   cfg.mlp_ratio, cfg.mask_ratio, cfg.norm_pixel_loss)
+
+
+def mgf_part_losses(head: MGFHead, latent: torch.Tensor, parts: list[TrainBatch], image_size: int) -> torch.Tensor:
+    """L_MGF per part (n_parts,): each window's future static image from its encoder output.
+
+    latent (n, N, D) holds the windows of `parts` concatenated in order (n = all their windows).
+    """
+    future = torch.cat([p.future_rgb_static for p in parts]).to(latent.device)
+    per_sample, _ = head(latent, preprocess_images(future, image_size), reduction="none")
+    return part_means(per_sample, [p.actions.shape[0] for p in parts])
+
+
+__all__ = [
+    "patchify", "sincos_pos_embed_2d", "masked_patch_loss", "MGFHead", "build_mgf_head", "mgf_part_losses",
+]

@@ -12,11 +12,11 @@ from models.diffusion.action_diffusion import sample_actions, score_matching_los
 from models.diffusion.edm import edm_c_noise
 from models.encoders.clip import CLIPImageEncoder, CLIPTextEncoder, PrecomputedTextEncoder
 from models.encoders.goal import GoalImageEncoder
-from models.encoders.resnet import ResNet18, preprocess_images
+from models.encoders.resnet import ResNet18
 from models.encoders.text import HashedTextEncoder
 from models.mdt.cla import CLAHead
 from models.mdt.config import MDTConfig
-from models.mdt.mgf import MGFHead
+from models.mdt.mgf import build_mgf_head, mgf_part_losses
 from models.mdt.transformer import MDTTransformer
 from models.policy import (
     CameraProprioPolicy,
@@ -61,12 +61,7 @@ class MDTPolicy(CameraProprioPolicy):
             adaln_zero_init=t.adaln_zero_init, adaln_modulation=t.adaln_modulation,
             noise_conditioning=t.noise_conditioning, architecture=t.architecture,
         )
-        m = cfg.mgf
-        self.mgf = (
-            MGFHead(t.dim, m.image_size, m.patch_size, m.dim, m.n_layers, m.n_heads, m.mlp_ratio,
-                    m.mask_ratio, m.norm_pixel_loss)
-            if m.enabled else None
-        )
+        self.mgf = build_mgf_head(t.dim, cfg.mgf)
         self.cla = CLAHead(cfg.cla.init_temperature) if cfg.cla.enabled else None
 
     def _build_obs_encoders(self) -> None:
@@ -177,11 +172,7 @@ class MDTPolicy(CameraProprioPolicy):
             logs["loss_sm"] = float(sm_parts.mean().detach())
 
         if self.mgf is not None:
-            future = preprocess_images(
-                torch.cat([p.future_rgb_static for p in parts]).to(device), c.mgf.image_size
-            )
-            mgf, _ = self.mgf(ctx, future, reduction="none")
-            mgf_parts = part_means(mgf, sizes)
+            mgf_parts = mgf_part_losses(self.mgf, ctx, parts, c.mgf.image_size)
             total = total + c.mgf.weight * mgf_parts.sum()
             logs["loss_mgf"] = float(mgf_parts.mean().detach())
         if use_cla:

@@ -30,6 +30,11 @@ def sinusoidal_embedding(x: torch.Tensor, dim: int, max_period: float = 10000.0)
     return F.pad(emb, (0, dim % 2))
 
 
+def goal_mlp(in_dim: int, dim: int) -> nn.Sequential:
+    """Goal vector (B, in_dim) -> goal token (B, dim): in -> 2D -> D with GELU (authors' form)."""
+    return nn.Sequential(nn.Linear(in_dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+
+
 class Attention(nn.Module):
     """Multi-head (self or cross) attention over F.scaled_dot_product_attention."""
 
@@ -184,9 +189,9 @@ class MDTTransformer(nn.Module):
         self.noise_conditioning = noise_conditioning
         self.architecture = architecture
         n_ctx = 1 + n_obs_tokens + int(noise_conditioning == "token")
-        # goal token MLPs (authors: 512 -> 2D -> D with GELU), one per goal modality
-        self.goal_img_mlp = nn.Sequential(nn.Linear(goal_dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
-        self.goal_lang_mlp = nn.Sequential(nn.Linear(lang_dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+        # one goal token MLP per goal modality (authors: 512 -> 2D -> D)
+        self.goal_img_mlp = goal_mlp(goal_dim, dim)
+        self.goal_lang_mlp = goal_mlp(lang_dim, dim)
         self.enc_pos = nn.Parameter(torch.zeros(1, n_ctx, dim))
         self.enc_drop = nn.Dropout(embed_dropout)
         if architecture == "encoder_decoder":
@@ -283,4 +288,4 @@ class MDTTransformer(nn.Module):
         return self.action_out(self.dec_ln(h))
 
 
-__all__ = ["sinusoidal_embedding", "Attention", "MLP", "Block", "modulate", "DecoderBlock", "MDTTransformer"]
+__all__ = ["sinusoidal_embedding", "goal_mlp", "Attention", "MLP", "Block", "modulate", "DecoderBlock", "MDTTransformer"]

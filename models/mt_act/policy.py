@@ -11,9 +11,9 @@ import torch
 from torch import nn
 
 from models.encoders.goal import GoalImageEncoder
-from models.encoders.resnet import preprocess_images
 from models.encoders.text import HashedTextEncoder
-from models.mdt.mgf import MGFHead
+from models.mdt.mgf import build_mgf_head, mgf_part_losses
+from models.mdt.transformer import goal_mlp
 from models.mt_act.config import MTACTConfig
 from models.mt_act.network import (
     ACTTransformer,
@@ -31,11 +31,6 @@ from models.policy import (
     cat_observations,
     part_means,
 )
-
-
-def _goal_mlp(in_dim: int, dim: int) -> nn.Sequential:
-    """Goal vector -> goal token (same form as MDT's goal MLPs: in -> 2D -> D, GELU)."""
-    return nn.Sequential(nn.Linear(in_dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
 
 
 class MTACTPolicy(CameraProprioPolicy):
@@ -57,8 +52,8 @@ class MTACTPolicy(CameraProprioPolicy):
             GoalImageEncoder(e.goal_dim, e.resnet_base_width, e.pooling) if e.goal_encoder == "resnet" else None
         )
         self.text_encoder = HashedTextEncoder(e.lang_dim, e.lang_buckets)
-        self.goal_img_mlp = _goal_mlp(e.goal_dim if self.goal_encoder is not None else t.dim, t.dim)
-        self.goal_lang_mlp = _goal_mlp(e.lang_dim, t.dim)
+        self.goal_img_mlp = goal_mlp(e.goal_dim if self.goal_encoder is not None else t.dim, t.dim)
+        self.goal_lang_mlp = goal_mlp(e.lang_dim, t.dim)
         self.proprio_encoder = nn.Linear(cfg.proprio_dim, t.dim) if cfg.use_proprio else None
         self.latent_in = nn.Linear(v.latent_dim, t.dim)
         self.cvae = CVAEEncoder(
@@ -70,13 +65,8 @@ class MTACTPolicy(CameraProprioPolicy):
             cfg.action_dim, cfg.action_chunk, self.n_tokens, t.dim, t.n_heads, t.n_enc_layers,
             t.n_dec_layers, t.ff_dim, t.attn_dropout, t.resid_dropout, t.mlp_dropout,
         )
-        m = cfg.mgf
         # MT-ACT + L_MGF (paper Tab. MT-ACT ablations): MDT's head on MT-ACT's encoder output
-        self.mgf = (
-            MGFHead(t.dim, m.image_size, m.patch_size, m.dim, m.n_layers, m.n_heads, m.mlp_ratio,
-                    m.mask_ratio, m.norm_pixel_loss)
-            if m.enabled else None
-        )
+        self.mgf = build_mgf_head(t.dim, cfg.mgf)
 
     # ----- inputs -----------------------------------------------------------------------------
 
@@ -135,10 +125,7 @@ class MTACTPolicy(CameraProprioPolicy):
         logs: dict[str, float] = {"loss_l1": float(l1_parts.mean().detach()),
                                   "loss_kl": float(kl_parts.mean().detach())}
         if self.mgf is not None:
-            future = torch.cat([p.future_rgb_static for p in parts]).to(device)
-            future = preprocess_images(future, c.mgf.image_size)
-            mgf, _ = self.mgf(memory, future, reduction="none")
-            mgf_parts = part_means(mgf, sizes)
+            mgf_parts = mgf_part_losses(self.mgf, memory, parts, c.mgf.image_size)
             total = total + c.mgf.weight * mgf_parts.sum()
             logs["loss_mgf"] = float(mgf_parts.mean().detach())
         total = total / len(parts)

@@ -101,7 +101,7 @@ class PolicyIOConfig:
     image_size_static: int = 224
     image_size_gripper: int = 84
     # no paper preset uses proprioception; the smoke presets turn it on so that a tiny model
-    # learns in minutes (a documented deviation); each policy's docstring says where the
+    # learns in minutes (a documented deviation); each config class's docstring says where the
     # normalised robot_obs enters
     use_proprio: bool = False
     proprio_dim: int = 15

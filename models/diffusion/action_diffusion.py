@@ -43,8 +43,7 @@ def sampling_sigmas(cfg: DiffusionConfig, device: torch.device | str | None = No
 
 
 def sample_actions(cfg: DiffusionConfig, net: NetFn, noise: torch.Tensor) -> torch.Tensor:
-    """Action chunks (B, T, A) in [-1, 1]: cfg's sampler from noise (B, T, A) ~ N(0, I) through
-    the EDM-preconditioned net."""
+    """Action chunks (B, T, A) in [-1, 1], sampled from noise (B, T, A) ~ N(0, I) as cfg sets it."""
     sigmas = sampling_sigmas(cfg, noise.device)
 
     def denoiser(x_t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:

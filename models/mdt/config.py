@@ -185,8 +185,7 @@ def paper_config() -> MDTConfig:
 
 
 def smoke_scale() -> dict[str, Any]:
-    """Input sizes and encoders of MDT smoke, which the baselines' smoke presets share (keyword
-    arguments of any PolicyIOConfig subclass with an encoder section)."""
+    """Keyword arguments for MDT smoke's input sizes and encoders, shared by the baselines' smoke presets."""
     return dict(
         image_size_static=96,
         image_size_gripper=64,

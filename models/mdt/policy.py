@@ -5,43 +5,35 @@ Shapes: B batch, T action chunk (10), A action dim (7), N encoder tokens, D mode
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
-from models.diffusion.edm import edm_c_noise, edm_denoise, edm_loss
-from models.diffusion.noise import sample_log_logistic
-from models.diffusion.sampling import make_sigmas, sample
+from models.diffusion.action_diffusion import sample_actions, score_matching_loss, training_sigmas
+from models.diffusion.edm import edm_c_noise
 from models.encoders.clip import CLIPImageEncoder, CLIPTextEncoder, PrecomputedTextEncoder
 from models.encoders.goal import GoalImageEncoder
-from models.encoders.resnet import ResNet18, preprocess_images
+from models.encoders.resnet import ResNet18
 from models.encoders.text import HashedTextEncoder
 from models.mdt.cla import CLAHead
 from models.mdt.config import MDTConfig
-from models.mdt.mgf import MGFHead
+from models.mdt.mgf import build_mgf_head, mgf_part_losses
 from models.mdt.transformer import MDTTransformer
-from models.policy import CameraProprioPolicy, Goal, Observation, PlayBatch, TrainBatch
-
-
-def _cat_obs(observations: list[Observation]) -> Observation:
-    """Concatenate observations along the batch (GroupNorm is per sample, so this is exact)."""
-    if len(observations) == 1:
-        return observations[0]
-    robot = [o.robot_obs for o in observations]
-    return Observation(
-        rgb_static=torch.cat([o.rgb_static for o in observations]),
-        rgb_gripper=torch.cat([o.rgb_gripper for o in observations]),
-        robot_obs=None if any(r is None for r in robot) else torch.cat(robot),
-    )
+from models.policy import (
+    CameraProprioPolicy,
+    Goal,
+    Observation,
+    PlayBatch,
+    TrainBatch,
+    cat_observations,
+    part_means,
+)
 
 
 class MDTPolicy(CameraProprioPolicy):
     """MDT: ResNet state tokens + goal token -> transformer encoder -> adaLN diffusion decoder."""
 
     def __init__(self, cfg: MDTConfig) -> None:
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         e, t = cfg.encoder, cfg.transformer
         self._build_obs_encoders()
         self.goal_encoder: nn.Module | None = None  # "shared": the static-camera ResNet
@@ -69,15 +61,8 @@ class MDTPolicy(CameraProprioPolicy):
             adaln_zero_init=t.adaln_zero_init, adaln_modulation=t.adaln_modulation,
             noise_conditioning=t.noise_conditioning, architecture=t.architecture,
         )
-        m = cfg.mgf
-        self.mgf = (
-            MGFHead(t.dim, m.image_size, m.patch_size, m.dim, m.n_layers, m.n_heads, m.mlp_ratio,
-                    m.mask_ratio, m.norm_pixel_loss)
-            if m.enabled else None
-        )
+        self.mgf = build_mgf_head(t.dim, cfg.mgf)
         self.cla = CLAHead(cfg.cla.init_temperature) if cfg.cla.enabled else None
-        self.register_buffer("robot_obs_mean", torch.zeros(cfg.proprio_dim))
-        self.register_buffer("robot_obs_std", torch.ones(cfg.proprio_dim))
 
     def _build_obs_encoders(self) -> None:
         """One trainable ResNet-18 per camera (MDT); MDT-V overrides (frozen encoder + Perceiver)."""
@@ -114,24 +99,6 @@ class MDTPolicy(CameraProprioPolicy):
             return self._goal_lang_token(goal.lang)
         return self._goal_image_token(goal.rgb_static)
 
-    def _denoise(self, x: torch.Tensor, sigma: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        """D(x; sigma) given the encoder output; x (B, T, A), sigma (B,), context (B, N, D)."""
-        return edm_denoise(
-            lambda x_in, c_noise: self.transformer.decode(x_in, c_noise, context),
-            x, sigma, self.cfg.diffusion.sigma_data,
-        )
-
-    def _denoise_encoding(
-        self, x: torch.Tensor, sigma: torch.Tensor, goal_tok: torch.Tensor, obs_tok: torch.Tensor
-    ) -> torch.Tensor:
-        """D(x; sigma) re-running the encoder at this step (noise-token ablation or no cache)."""
-        return edm_denoise(
-            lambda x_in, c_noise: self.transformer.decode(
-                x_in, c_noise, self.transformer.encode(goal_tok, obs_tok, c_noise)
-            ),
-            x, sigma, self.cfg.diffusion.sigma_data,
-        )
-
     # ----- training ---------------------------------------------------------------------------
 
     def _encode_windows(
@@ -158,7 +125,7 @@ class MDTPolicy(CameraProprioPolicy):
                 if use_cla:
                     ctx_cla = enc(self._goal_image_token(lang.goal_rgb_static), self._obs_tokens(lang.obs), c_lang)
             return torch.cat(ctxs), ctx_cla
-        obs_tok = self._obs_tokens(_cat_obs([p.obs for p in parts]))  # (n_all, N-1, D)
+        obs_tok = self._obs_tokens(cat_observations([p.obs for p in parts]))  # (n_all, N-1, D)
         goal_imgs = [vis.goal_rgb_static] + ([lang.goal_rgb_static] if use_cla else [])
         img_goal = self._goal_image_token(torch.cat(goal_imgs))
         goals, enc_obs = [img_goal[:n_vis]], [obs_tok]
@@ -180,20 +147,13 @@ class MDTPolicy(CameraProprioPolicy):
         With fuse_batches all parts share one ResNet pass and one transformer-encoder pass.
         """
         c = self.cfg
-        parts: list[TrainBatch] = [batch.vis] + ([batch.lang] if batch.lang is not None else [])
-        if batch.lang is not None and batch.lang.lang is None:
-            raise ValueError("PlayBatch.lang needs TrainBatch.lang instructions")
+        parts = batch.parts()
         sizes = [p.actions.shape[0] for p in parts]
         n_vis, n_all = sizes[0], sum(sizes)
         use_cla = self.cla is not None and batch.lang is not None
         device = self.robot_obs_mean.device
 
-        d = c.diffusion
-        sigma = sample_log_logistic(
-            # loc = ln(sigma_data) (authors' loglogistic density)
-            n_all, math.log(d.sigma_data), d.density_scale, d.sigma_min, d.sigma_max,
-            device=device,
-        )
+        sigma = training_sigmas(c.diffusion, n_all, device)
         # noise-token ablation: the encoder sees each window's sigma; its output then also feeds
         # MGF and CLA (the noise token is last, so CLA's token_index keeps its meaning)
         c_noise = edm_c_noise(sigma) if self.transformer.encoder_needs_noise else None
@@ -204,20 +164,15 @@ class MDTPolicy(CameraProprioPolicy):
             total = ctx.new_zeros(())
         else:
             actions = torch.cat([p.actions for p in parts]).to(device, torch.float32)
-            sm = edm_loss(
-                lambda x_in, c_noise: self.transformer.decode(x_in, c_noise, ctx),
-                actions, sigma, torch.randn_like(actions), d.sigma_data, reduction="none",
+            sm = score_matching_loss(
+                c.diffusion, lambda x_in, c_noise: self.transformer.decode(x_in, c_noise, ctx), actions, sigma
             )
-            sm_parts = [s.mean() for s in sm.split(sizes)]
-            total = torch.stack(sm_parts).sum()
-            logs["loss_sm"] = float(torch.stack(sm_parts).mean().detach())
+            sm_parts = part_means(sm, sizes)
+            total = sm_parts.sum()
+            logs["loss_sm"] = float(sm_parts.mean().detach())
 
         if self.mgf is not None:
-            future = preprocess_images(
-                torch.cat([p.future_rgb_static for p in parts]).to(device), c.mgf.image_size
-            )
-            mgf, _ = self.mgf(ctx, future, reduction="none")
-            mgf_parts = torch.stack([s.mean() for s in mgf.split(sizes)])
+            mgf_parts = mgf_part_losses(self.mgf, ctx, parts, c.mgf.image_size)
             total = total + c.mgf.weight * mgf_parts.sum()
             logs["loss_mgf"] = float(mgf_parts.mean().detach())
         if use_cla:
@@ -246,27 +201,21 @@ class MDTPolicy(CameraProprioPolicy):
         cache_encoder=False re-runs it every step (authors' code), as does the noise-token
         ablation (transformer.noise_conditioning="token"), whose encoder sees sigma.
         """
-        c, d = self.cfg, self.cfg.diffusion
-        device = self.robot_obs_mean.device
         obs_tok = self._obs_tokens(obs)
         goal_tok = self._goal_token(goal)
-        b = obs_tok.shape[0]
-        if noise is None:
-            noise = torch.randn(b, c.action_chunk, c.action_dim, device=device)
-        sigmas = make_sigmas(d.schedule, d.sampling_steps, d.sampling_sigma_min, d.start_sigma,
-                             rho=d.karras_rho, device=device)
-        x = noise.to(device, torch.float32) * sigmas[0]
-        if c.cache_encoder and not self.transformer.encoder_needs_noise:
-            context = self.transformer.encode(goal_tok, obs_tok)
+        noise = self._start_noise(noise, obs_tok.shape[0])
+        tf = self.transformer
+        if self.cfg.cache_encoder and not tf.encoder_needs_noise:
+            context = tf.encode(goal_tok, obs_tok)
 
-            def denoiser(x_t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-                return self._denoise(x_t, s, context)
+            def net(x_in: torch.Tensor, c_noise: torch.Tensor) -> torch.Tensor:
+                return tf.decode(x_in, c_noise, context)
         else:  # the noise-token ablation's encoder depends on sigma: re-run it every step
 
-            def denoiser(x_t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-                return self._denoise_encoding(x_t, s, goal_tok, obs_tok)
+            def net(x_in: torch.Tensor, c_noise: torch.Tensor) -> torch.Tensor:
+                return tf.decode(x_in, c_noise, tf.encode(goal_tok, obs_tok, c_noise))
 
-        return sample(d.sampler, denoiser, x, sigmas).clamp(-1.0, 1.0)
+        return sample_actions(self.cfg.diffusion, net, noise)
 
     def reset(self) -> None:
         """No per-episode state: instruction embeddings are deterministic and stay cached."""

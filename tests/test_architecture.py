@@ -182,3 +182,42 @@ def test_no_platform_module_is_longer_than_about_400_lines():
     long = {name: n for name, path in MODULES.items()
             if name.startswith("platform") and (n := len(path.read_text().splitlines())) > 420}
     assert not long, long
+
+
+def _tracked_text_files() -> list[Path]:
+    out = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"],
+                         capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=60).stdout.split()
+    return [PROJECT_ROOT / f for f in out
+            if f.endswith((".py", ".yaml", ".md", ".toml", ".sh", ".cfg")) and (PROJECT_ROOT / f).is_file()]
+
+
+def test_no_comment_cites_a_document_outside_the_repository():
+    import re
+
+    outside = re.compile(r"(?<![\w/])(calvin\.md|libero\.md|stack\.md|ARCHITECTURE\.md|mdt_reference_impl"
+                         r"|mdt_paper\.tex|shared/reference|digest \d|digest mdt)")
+    hits = []
+    for path in _tracked_text_files():
+        rel = path.relative_to(PROJECT_ROOT)
+        if rel.parts[0] == "docs" or rel == Path("tests/test_architecture.py"):
+            continue
+        for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            for m in outside.finditer(line):
+                if line[max(0, m.start() - 5):m.start()] != "docs/":
+                    hits.append(f"{rel}:{n}: {line.strip()}")
+    assert not hits, "\n".join(hits)
+
+
+def test_every_docs_citation_names_an_existing_heading():
+    import re
+
+    heads = {p.relative_to(PROJECT_ROOT).as_posix(): set(re.findall(r"^#+\s*(.+?)\s*$", p.read_text(), re.M))
+             for p in (PROJECT_ROOT / "docs").glob("*.md")}
+    cited = re.compile(r'(docs/[\w]+\.md),\s+"([^"]+)"')
+    bad = []
+    for path in _tracked_text_files():
+        text = " ".join(line.strip().lstrip("#").strip() for line in path.read_text(errors="replace").splitlines())
+        for doc, heading in cited.findall(text):
+            if heading not in heads.get(doc, set()):
+                bad.append(f"{path.relative_to(PROJECT_ROOT)}: {doc}, {heading!r}")
+    assert not bad, "\n".join(bad)

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import yaml
@@ -97,6 +98,11 @@ def test_sweep_runs_trials_tracks_them_and_resumes(tmp_path, mlflow_uri, ray_loc
         assert len(client.get_metric_history(child.info.run_id, "train/loss")) >= 2
         names = {a.path for a in client.list_artifacts(child.info.run_id)}
         assert {"config.yaml", "checkpoint"} <= names
+        # resolved once, by the driver: MLflow's config.yaml and params are what the trial trained
+        trained = (sweep_dir / "trials" / child.info.run_name / "config.yaml").read_text()
+        logged = Path(client.download_artifacts(child.info.run_id, "config.yaml", str(tmp_path))).read_text()
+        assert logged == trained
+        assert child.data.params["train.num_threads"] == str(yaml.safe_load(trained)["train"]["num_threads"]) == "1"
 
     # Re-running resumes: finished trials are not retrained, the parent run is reused.
     ckpts = sorted(sweep_dir.glob("trials/*/checkpoints/step_*/policy.pt"))

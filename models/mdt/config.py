@@ -71,11 +71,13 @@ class TransformerConfig:
     resid_dropout: float = 0.1
     mlp_dropout: float = 0.05
     embed_dropout: float = 0.0
-    # authors' code masks cross-attention with a top-left causal mask (accidental, digest 1.8.1);
+    # authors' code masks cross-attention with a top-left causal mask (accidental;
+    # docs/reference_impl.md, "Causal mask on decoder cross-attention");
     # the paper describes none: default False
     causal_cross_attention: bool = False
     # authors' code adds no position embedding to action tokens (order only from the causal
-    # mask, digest 1.8.2); default True (learned per-position embedding)
+    # mask; docs/reference_impl.md, "No position embedding on action tokens"); default True
+    # (learned per-position embedding)
     action_pos_emb: bool = True
     # DiT adaLN-Zero (paper cites DiT): zero-init modulation, default True; authors: False
     adaln_zero_init: bool = True
@@ -113,7 +115,8 @@ class MGFConfig:
     n_heads: int = 8
     mlp_ratio: int = 4
     mask_ratio: float = 0.75
-    # paper table True (default); the authors' code does not apply it (digest 1.8.6)
+    # paper table True (default); the authors' code does not apply it (docs/reference_impl.md,
+    # "Pixel-normalised MGF loss not applied")
     norm_pixel_loss: bool = True
 
     def __post_init__(self) -> None:

@@ -56,7 +56,8 @@ class TokenEncoderConfig:
     weights_path: str = ""
     seed: int = 0
     # input normalisation: "imagenet" (what Voltron and ImageNet ViTs expect, default);
-    # "authors": ImageNet normalisation on top of CLIP-normalised images (digest 1.8.8)
+    # "authors": ImageNet normalisation on top of CLIP-normalised images (docs/reference_impl.md,
+    # "Voltron normalisation")
     normalization: str = "imagenet"
     # keep the frozen weights in checkpoints (True); False rebuilds them from seed / files on
     # load. Voltron is never saved (its DistilBERT and MAE decoder would come along)

@@ -113,7 +113,7 @@ def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor, form: st
     """adaLN modulation of x (B, L, D) by shift, scale (B, 1, D): DiT or the authors' form."""
     if form == "dit":
         return x * (1 + scale) + shift  # DiT (paper cites Peebles & Xie): identity at scale 0
-    return shift + x * scale  # authors' code (digest 1.8.5)
+    return shift + x * scale  # authors' code (docs/reference_impl.md, "adaLN modulation form")
 
 
 class DecoderBlock(nn.Module):

@@ -31,10 +31,10 @@ def trial_tracker(tracker: Any, parent_id: str, sweep_dir: Path) -> Any:
             self.runs: dict[str, str] = json.loads(runs_file.read_text()) if runs_file.is_file() else {}
 
         def on_trial_start(self, iteration, trials, trial, **info) -> None:
-            key = trial.config["key"]
+            key = trial.config["trial"]["key"]
             if key in self.runs and tracker.run_exists(self.runs[key]):
                 return
-            plan = read_plan(sweep_dir, trial.config["runs"][0])
+            plan = read_plan(sweep_dir, trial.config["trial"]["runs"][0])
             run_id = tracker.start_run(key, parent_run_id=parent_id, tags={"kind": "trial"})
             log_run_record(tracker, run_id, plan.config_yaml)
             tracker.log_params(run_id, {f"sweep.{k}": v for k, v in plan.params.items()})
@@ -42,13 +42,13 @@ def trial_tracker(tracker: Any, parent_id: str, sweep_dir: Path) -> Any:
             atomic_write_text(runs_file, json.dumps(self.runs, indent=1))
 
         def on_trial_result(self, iteration, trials, trial, result, **info) -> None:
-            run_id = self.runs.get(trial.config["key"])
+            run_id = self.runs.get(trial.config["trial"]["key"])
             if run_id:
                 metrics = {k: v for k, v in result.items() if k.startswith(("train/", "eval/"))}
                 tracker.log_metrics(run_id, metrics, int(result.get("step", iteration)))
 
         def on_trial_complete(self, iteration, trials, trial, **info) -> None:
-            run_id = self.runs.get(trial.config["key"])
+            run_id = self.runs.get(trial.config["trial"]["key"])
             result = trial.last_result or {}
             if not run_id:
                 return
@@ -61,7 +61,7 @@ def trial_tracker(tracker: Any, parent_id: str, sweep_dir: Path) -> Any:
             tracker.end_run(run_id, "FINISHED")
 
         def on_trial_error(self, iteration, trials, trial, **info) -> None:
-            run_id = self.runs.get(trial.config["key"])
+            run_id = self.runs.get(trial.config["trial"]["key"])
             if run_id:
                 tracker.end_run(run_id, "FAILED")
 

@@ -142,13 +142,13 @@ def read_plan(sweep_dir: str | Path, key: str) -> TrialPlan:
 def run_trial(config: dict, ctx: SweepContext) -> None:
     """Ray Tune function trainable: train + evaluate the planned runs of one trial.
 
-    `config["runs"]` names the plans (one per seed of an optuna trial, one for a grid trial);
+    `config["trial"]["runs"]` names the plans (one per seed of an optuna trial, one for a grid trial);
     an optuna trial's objective is the seed mean.
     """
     from ray import tune
 
     finals = []
-    for key in config["runs"]:
+    for key in config["trial"]["runs"]:
         plan = read_plan(ctx.sweep_dir, key)
         run_dir = Path(ctx.sweep_dir) / "trials" / plan.key
 

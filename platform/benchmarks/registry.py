@@ -48,14 +48,18 @@ def get(name: str) -> Benchmark:
     return _REGISTRY[name]
 
 
+def _having(bench: Benchmark, part: str, key: str, what: str) -> Benchmark:
+    """`bench` if it has `part` (e.g. a dataset), else a ConfigError naming those that do."""
+    if getattr(bench, part) is None:
+        having = [n for n in names() if getattr(_REGISTRY[n], part) is not None]
+        raise ConfigError(f"config: {key} {bench.name!r} has no {what} "
+                          f"(benchmarks with one: {', '.join(having)})")
+    return bench
+
+
 def data_benchmark(cfg: ExperimentConfig) -> Benchmark:
     """The benchmark `data.benchmark` names; it must have training data."""
-    bench = get(cfg.data.benchmark)
-    if bench.dataset is None:
-        with_data = [n for n in names() if _REGISTRY[n].dataset is not None]
-        raise ConfigError(f"config: data.benchmark {bench.name!r} has no training data "
-                          f"(benchmarks with data: {', '.join(with_data)})")
-    return bench
+    return _having(get(cfg.data.benchmark), "dataset", "data.benchmark", "training data")
 
 
 def eval_benchmark(cfg: ExperimentConfig) -> Benchmark:
@@ -65,12 +69,7 @@ def eval_benchmark(cfg: ExperimentConfig) -> Benchmark:
     if name == "auto":
         data = data_benchmark(cfg)
         name = data.evaluated_by or data.name
-    bench = get(name)
-    if bench.evaluate is None:
-        with_eval = [n for n in names() if _REGISTRY[n].evaluate is not None]
-        raise ConfigError(f"config: eval.benchmark {name!r} has no evaluation protocol "
-                          f"(benchmarks that evaluate: {', '.join(with_eval)})")
-    return bench
+    return _having(get(name), "evaluate", "eval.benchmark", "evaluation protocol")
 
 
 def finalize(cfg: ExperimentConfig) -> ExperimentConfig:

@@ -8,6 +8,7 @@ from platform.config.loader import (
     Layer,
     config_layers,
     flatten,
+    load_yaml,
     mapping_layers,
     merge,
     nest,
@@ -31,7 +32,7 @@ from platform.config.schema import (
 )
 
 __all__ = [
-    "ConfigError", "Layer", "config_layers", "flatten", "mapping_layers", "merge", "nest",
+    "ConfigError", "Layer", "config_layers", "flatten", "load_yaml", "mapping_layers", "merge", "nest",
     "override_layers", "parse_overrides", "read_yaml", "suggest", "to_dict",
     "DataConfig", "EvalConfig", "ExperimentConfig", "TrackingConfig", "TrainConfig",
     "build_config", "dump_yaml", "from_resolved_dict", "from_yaml", "load_config",

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import re
 import types
 import typing
 from collections.abc import Iterable
@@ -22,6 +23,21 @@ from platform.config.sections import extension_sections
 from platform.paths import resolve_path
 
 Layer = tuple[str, dict]  # (source named in errors, nested mapping of updates)
+
+
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2 floats: `1e-4` is a number, not the string '1e-4'."""
+
+
+# YAML 1.1 (PyYAML) wants a dot in an exponent float, so `lr: 1e-4` would be text
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"))
+
+
+def load_yaml(text: str) -> Any:
+    """Parse YAML text safely (no tags), reading `1e-4` as a float as YAML 1.2 does."""
+    return yaml.load(text, Loader=_Loader)  # a SafeLoader subclass: no tags, no objects
 
 
 class ConfigError(ValueError):
@@ -158,7 +174,7 @@ def parse_overrides(items: list[str]) -> list[tuple[str, Any]]:
             raise ConfigError(f"--set {item!r}: expected key=value, e.g. model.mgf.mask_ratio=0.5")
         key, raw = item.split("=", 1)
         try:
-            value = yaml.safe_load(raw) if raw != "" else ""
+            value = load_yaml(raw) if raw != "" else ""
         except yaml.YAMLError as err:
             raise ConfigError(f"--set {item!r}: value is not valid YAML: {err}") from err
         out.append((key.strip(), value))
@@ -182,9 +198,12 @@ def read_yaml(path: str | Path) -> dict:
     if not path.is_file():
         raise ConfigError(f"{path}: config file not found")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = load_yaml(path.read_text())
     except yaml.YAMLError as err:
         raise ConfigError(f"{path}: not valid YAML: {err}") from err
+    if data is None:  # an empty file meaning "all defaults" hid a wrong or truncated path
+        raise ConfigError(f"{path}: the file is empty (or only comments); expected a mapping of "
+                          "settings, e.g. 'name: my_run'")
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
     return data

@@ -10,6 +10,7 @@ run uses, and the fields derived from it, are the benchmark registry's business
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ from platform.config.loader import (
     Layer,
     coerce,
     config_layers,
+    load_yaml,
     merge,
     suggest,
     to_dict,
@@ -92,6 +94,19 @@ class TrainConfig:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        # each of these silently corrupts training when out of range (a negative grad_clip
+        # reverses the gradient in clip_grad_norm_, a negative weight decay grows the weights)
+        for name, ok, why in (
+            ("grad_clip", self.grad_clip >= 0.0, "must be >= 0 (0: no clipping)"),
+            ("weight_decay", self.weight_decay >= 0.0, "must be >= 0"),
+            ("warmup_start_factor", 0.0 <= self.warmup_start_factor <= 1.0, "must be in [0, 1]"),
+            ("final_lr_factor", 0.0 <= self.final_lr_factor <= 1.0, "must be in [0, 1]"),
+            ("ema_power", self.ema_power > 0.0, "must be > 0"),
+            ("num_threads", self.num_threads >= 0, "must be >= 0 (0: torch's default)"),
+            ("num_workers", self.num_workers >= 0, "must be >= 0"),
+        ):
+            if not (ok and math.isfinite(getattr(self, name))):
+                raise ValueError(f"{name} {why}, got {getattr(self, name)}")
 
 
 @dataclass
@@ -107,6 +122,16 @@ class EvalConfig(Extensible):
     instructions: str = "val"  # val: CALVIN's held-out sentence per task; train: a training one
     seed: int = 0
     max_worker_restarts: int = 3  # a crashed actor is replaced and its chain rerun
+    # torch threads inside each worker actor and for the policy's inference, whatever Ray
+    # reserves: thread count and batch size change float reductions, and a rollout that
+    # diverges once never comes back, so a checkpoint's score would depend on the machine
+    worker_threads: int = 1
+    inference_threads: int = 1
+    # False: the policy acts on each environment's observation alone, so a chain's actions do
+    # not depend on which other chains share the round (identical results with 1 or 8
+    # workers); True batches the rows of all workers in one call (faster on a GPU, results
+    # then vary with the worker count in the last float bits)
+    batched_inference: bool = False
     libero: LiberoEvalConfig = field(default_factory=LiberoEvalConfig)  # benchmark: libero
     # the registered benchmark whose protocol evaluates the policy, e.g. calvin_env (CALVIN
     # chains on the official simulator); auto: the one that data.benchmark names for it
@@ -122,8 +147,13 @@ class EvalConfig(Extensible):
         for name in ("num_chains", "chain_length", "max_steps_per_task", "execute_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.num_workers < 1:
-            raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
+        for name in ("num_workers", "worker_threads", "inference_threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.worker_cpus >= 0.0:
+            raise ValueError(f"worker_cpus must be >= 0, got {self.worker_cpus}")
+        if self.max_worker_restarts < 0:
+            raise ValueError(f"max_worker_restarts must be >= 0, got {self.max_worker_restarts}")
         if self.instructions not in ("val", "train"):
             raise ValueError(f"instructions must be 'val' or 'train', got {self.instructions!r}")
         if self.sequences not in ("auto", "official", "playtable"):
@@ -137,6 +167,26 @@ class TrackingConfig:
 
     uri: str = ""  # empty: sqlite:///<repo>/mlflow.db
     experiment: str = "mdt"
+    # before anything starts, a server must answer within this many seconds
+    connect_timeout_s: float = 5.0
+    # MLflow's own HTTP client (MLFLOW_HTTP_REQUEST_TIMEOUT, _MAX_RETRIES, _BACKOFF_FACTOR,
+    # set from here): its defaults (120 s, 7 retries, factor 2) block a call ~4 minutes
+    http_timeout_s: int = 10
+    http_max_retries: int = 2
+    http_backoff_factor: int = 1
+    # training metrics go to <run>/tracking/metrics.jsonl and a background writer; while the
+    # server is down it retries every retry_s, and the end of a run waits flush_timeout_s for
+    # it before leaving the rest to `python -m platform.replay <run dir>`
+    retry_s: float = 2.0
+    flush_timeout_s: float = 60.0
+
+    def __post_init__(self) -> None:
+        for name in ("connect_timeout_s", "http_timeout_s", "retry_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("http_max_retries", "http_backoff_factor", "flush_timeout_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
     def resolved_uri(self) -> str:
         """The tracking URI to use."""
@@ -215,7 +265,7 @@ def from_resolved_dict(data: dict, source: str = "config.yaml") -> ExperimentCon
 
 def from_yaml(text: str, source: str = "config.yaml") -> ExperimentConfig:
     """Rebuild an ExperimentConfig from resolved YAML text (a run's `config.yaml`)."""
-    data = yaml.safe_load(text)
+    data = load_yaml(text)
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
     return from_resolved_dict(data, source)

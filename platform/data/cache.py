@@ -27,41 +27,73 @@ import shutil
 import sys
 import time
 import uuid
+import zipfile
+import zlib
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from .errors import DatasetError
+
 CACHE_KEYS = ("rgb_static", "rgb_gripper", "rel_actions", "robot_obs", "scene_obs")
 # vectors are stored as float32 whatever the npz holds (real dumps may be float64)
 FLOAT_KEYS = ("rel_actions", "robot_obs", "scene_obs")
-CACHE_VERSION = 2  # 2: fingerprint.json lists every array's shape (one format for every cache)
+FINITE_KEYS = ("rel_actions", "robot_obs")  # what training reads as numbers: NaN here is fatal
+# 2: fingerprint.json lists every array's shape (one format for every cache); 3: the source
+# fingerprint holds a digest of every frame file's size and mtime, so an edited frame is seen
+CACHE_VERSION = 3
 FINGERPRINT_FILE = "fingerprint.json"
 
 
-class CalvinFormatError(ValueError):
+class CalvinFormatError(DatasetError):
     """A CALVIN-format file is missing something the reader needs (names file and key)."""
 
 
+def check_finite(values: np.ndarray, where: str, key: str) -> None:
+    """DatasetError naming `where` (a file, a demo) and `key` if any value is NaN or infinite."""
+    values = np.asarray(values)
+    if values.dtype.kind == "f" and not np.isfinite(values).all():
+        bad = np.argwhere(~np.isfinite(values))
+        raise DatasetError(f"{where}: key {key!r} holds {len(bad)} non-finite values (first at "
+                           f"index {bad[0].tolist()}: {values[tuple(bad[0])]}); expected finite "
+                           "numbers (training on them makes every loss NaN)")
+
+
 def load_frame(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
-    """Read `keys` of one per-frame npz; float vectors are cast to float32."""
+    """Read `keys` of one per-frame npz; float vectors are cast to float32, and actions and
+    proprio (FINITE_KEYS) must be finite."""
     if not path.is_file():
         raise FileNotFoundError(f"CALVIN frame file not found: {path}")
-    with np.load(path, allow_pickle=False) as npz:
+    try:
+        npz = np.load(path, allow_pickle=False)
+    except (zipfile.BadZipFile, EOFError, ValueError, OSError) as err:
+        raise CalvinFormatError(f"{path}: not a readable npz file ({type(err).__name__}: {err}); "
+                                f"expected a zip of .npy arrays with keys {list(keys)} "
+                                "(truncated download or copy?)") from err
+    with npz:
         out = {}
         for key in keys:
             if key not in npz.files:
                 raise CalvinFormatError(f"{path}: missing key {key!r} (has {sorted(npz.files)})")
-            value = npz[key]
+            try:
+                value = npz[key]
+            except (zipfile.BadZipFile, EOFError, ValueError, OSError, zlib.error) as err:
+                raise CalvinFormatError(f"{path}: key {key!r} is corrupted ({type(err).__name__}: "
+                                        f"{err}); expected a readable {key}.npy member") from err
+            if key in FINITE_KEYS:
+                check_finite(value, str(path), key)
             out[key] = value.astype(np.float32) if key in FLOAT_KEYS else value
         return out
 
 
 def make_fingerprint(
-    frame_ids: np.ndarray, ep_start_end_ids: np.ndarray, first_file: str, last_file: str
+    frame_ids: np.ndarray, ep_start_end_ids: np.ndarray, first_file: str, last_file: str,
+    files_sha256: str = "",
 ) -> dict:
-    """What identifies the source split: frame count, segments, first and last file names."""
+    """What identifies the source split: frame count, segments, first and last file names, and
+    `files_sha256` (`files_digest` of the frame files: an edited frame changes it)."""
     segs = np.ascontiguousarray(ep_start_end_ids, dtype=np.int64)
     return {
         "version": CACHE_VERSION,
@@ -71,7 +103,25 @@ def make_fingerprint(
         "ep_start_end_ids": segs.tolist(),
         "first_file": first_file,
         "last_file": last_file,
+        "files_sha256": files_sha256,
     }
+
+
+def files_digest(paths: Sequence[Path], workers: int = 8) -> str:
+    """sha256 over every file's name, size and mtime (ns): one stat per file, no reading, so a
+    frame rewritten in place (an edit, a re-download) is noticed even with the same name."""
+    def stat(path: Path) -> str:
+        try:
+            st = os.stat(path)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"CALVIN frame file not found: {path}") from None
+        return f"{path.name}\t{st.st_size}\t{st.st_mtime_ns}\n"
+
+    digest = hashlib.sha256()
+    with ThreadPoolExecutor(max(1, workers)) as pool:  # stat waits on the disk, not the GIL
+        for line in pool.map(stat, paths, chunksize=1024):
+            digest.update(line.encode())
+    return digest.hexdigest()
 
 
 class FrameCache:

@@ -31,7 +31,14 @@ import numpy as np
 from platform.config.calvin import CalvinDataConfig
 
 from . import keys as K
-from .cache import CalvinFormatError, FrameCache, load_frame, make_fingerprint, open_or_build_cache
+from .cache import (
+    CalvinFormatError,
+    FrameCache,
+    files_digest,
+    load_frame,
+    make_fingerprint,
+    open_or_build_cache,
+)
 from .calvin_format import (
     load_lang_file,
     load_scene_info,
@@ -39,6 +46,7 @@ from .calvin_format import (
     naming_pattern,
     parse_statistics,
 )
+from .errors import load_pickled_npy
 from .goal_sampling import goal_frames, goal_offsets
 from .windows import WindowIndex
 
@@ -88,27 +96,30 @@ class CalvinDataset(WindowIndex):
         self.scene_info = load_scene_info(info_path)
         self._stats = parse_statistics(self.split_dir / "statistics.yaml")
         self._cache: FrameCache | None = None
+        self._first_values: dict[str, np.ndarray] = {}  # naive path: shapes every frame must have
         if cfg.use_cache:
             cache_dir = (
                 Path(cfg.cache_dir) if cfg.cache_dir else Path(cfg.path) / f".cache_{cfg.split}"
             )
-            fp = make_fingerprint(
-                self.frame_ids,
-                self.segments,
-                self.frame_path(int(self.frame_ids[0])).name,
-                self.frame_path(int(self.frame_ids[-1])).name,
-            )
             self._cache = open_or_build_cache(
                 cache_dir,
-                fp,
+                self.cache_fingerprint(),
                 self.frame_ids,
                 self.frame_path,
                 progress_every=cfg.cache_progress_every,
                 workers=cfg.cache_workers,
             )
 
+    def cache_fingerprint(self) -> dict:
+        """What the frame cache must have been built from: ids, segments and every frame
+        file's size and mtime (an edited frame invalidates the cache)."""
+        paths = [self.frame_path(int(f)) for f in self.frame_ids]
+        return make_fingerprint(self.frame_ids, self.segments, paths[0].name, paths[-1].name,
+                                files_digest(paths, self.cfg.cache_workers))
+
     # ---- index (len_vis, vis_start, len_lang: WindowIndex) ---------------------------------
     def frame_path(self, frame_id: int) -> Path:
+        """The per-frame npz file of `frame_id`."""
         return self.split_dir / f"{self._prefix}{frame_id:0{self._digits}d}.npz"
 
     def segment_end(self, frame_ids: np.ndarray | int) -> np.ndarray:
@@ -247,8 +258,7 @@ class CalvinDataset(WindowIndex):
         path = self.split_dir / self.cfg.lang_folder / "embeddings.npy"
         if not path.is_file():
             raise FileNotFoundError(f"CALVIN rollout embeddings not found: {path}")
-        data = np.load(path, allow_pickle=True)
-        data = data.item() if isinstance(data, np.ndarray) and data.shape == () else data
+        data = load_pickled_npy(path, "a pickled dict {task: {'emb', 'ann'}}")
         if not isinstance(data, dict):
             raise CalvinFormatError(f"{path}: expected a pickled dict {{task: {{'emb', 'ann'}}}}")
         for task, entry in data.items():
@@ -264,10 +274,20 @@ class CalvinDataset(WindowIndex):
         # naive path: one npz per distinct frame, as CALVIN's own DiskDataset does
         ids = np.asarray(frame_ids, dtype=np.int64)
         uniq, inv = np.unique(ids.ravel(), return_inverse=True)
+        first = self._first_values.get(key)
+        if first is None:
+            first = self._first_values[key] = load_frame(self.frame_path(int(self.frame_ids[0])), (key,))[key]
         if uniq.size == 0:  # empty batch: still give the right trailing shape and dtype
-            first = load_frame(self.frame_path(int(self.frame_ids[0])), (key,))[key]
             return np.empty(ids.shape + first.shape, dtype=first.dtype)
-        values = np.stack([load_frame(self.frame_path(int(f)), (key,))[key] for f in uniq])
+        frames = []
+        for f in uniq:
+            value = load_frame(self.frame_path(int(f)), (key,))[key]
+            if value.shape != first.shape:  # the cache build checks the same (cache._build)
+                raise CalvinFormatError(
+                    f"{self.frame_path(int(f))}: key {key!r} has shape {value.shape}, first frame "
+                    f"{self.frame_path(int(self.frame_ids[0])).name} has {first.shape}")
+            frames.append(value)
+        values = np.stack(frames)
         return values[inv].reshape(ids.shape + values.shape[1:])
 
     def _load_lang(self) -> None:
@@ -277,6 +297,11 @@ class CalvinDataset(WindowIndex):
         starts, last_starts, rows = [], [], []
         self._lang_path = self.split_dir / self.cfg.lang_folder / "auto_lang_ann.npy"
         self.lang_dropped = 0
+        n_ann = 0
+        if not self.cfg.lang_folder:
+            self.lang_problem = "data.calvin.lang_folder is '' (no language annotations are read)"
+        elif not self._lang_path.is_file() and not self.cfg.lang_required:
+            self.lang_problem = f"{self._lang_path}: not found (data.calvin.lang_required=false)"
         if self.cfg.lang_folder and (self._lang_path.is_file() or self.cfg.lang_required):
             if not self._lang_path.parent.is_dir():
                 found = sorted(p.name for p in self.split_dir.glob("lang_*") if p.is_dir())
@@ -293,6 +318,7 @@ class CalvinDataset(WindowIndex):
                 raise CalvinFormatError(
                     f"{self._lang_path}: language.ann ({len(texts)}), language.task ({len(tasks)}) and info.indx ({len(indx)}) differ in length"
                 )
+            n_ann = len(texts)
             for row, ((s, e), text, task) in enumerate(zip(indx, texts, tasks, strict=True)):
                 s, e = int(s), int(e)
                 try:
@@ -315,6 +341,11 @@ class CalvinDataset(WindowIndex):
                 f"or shorter than action_chunk={T}",
                 stacklevel=3,
             )
+        if self._lang_path.is_file() and not self.lang_text:
+            self.lang_problem = (
+                f"{self._lang_path}: key 'language.ann' has no annotations" if n_ann == 0 else
+                f"{self._lang_path}: all {n_ann} annotations of key 'info.indx' lie outside the "
+                f"segments of ep_start_end_ids.npy or are shorter than action_chunk={T}")
         self.lang_start = np.asarray(starts, dtype=np.int64)
         self.lang_last_start = np.asarray(last_starts, dtype=np.int64)
         self._lang_rows = np.asarray(rows, dtype=np.int64)

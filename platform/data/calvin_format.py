@@ -12,14 +12,18 @@ import numpy as np
 import yaml
 
 from .cache import CalvinFormatError
+from .errors import load_npy, load_pickled_npy
 
 
 def parse_statistics(path: Path) -> dict:
     """statistics.yaml -> plain lists; accepts act_*_bound and action_*_bound spellings."""
     if not path.is_file():
         raise FileNotFoundError(f"CALVIN statistics file not found: {path}")
-    with open(path) as f:
-        data = yaml.safe_load(f) or {}
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f) or {}
+    except yaml.YAMLError as err:
+        raise CalvinFormatError(f"{path}: not valid YAML ({err})") from err
     if not isinstance(data, dict):
         raise CalvinFormatError(f"{path}: expected a mapping at top level")
     out: dict = {}
@@ -47,13 +51,23 @@ def parse_statistics(path: Path) -> dict:
         raise CalvinFormatError(
             f"{path}: missing keys 'act_min_bound'/'act_max_bound' (or 'action_min_bound'/'action_max_bound')"
         )
+    for key, values in (("robot_obs.mean", out["robot_obs"]["mean"]), ("robot_obs.std", out["robot_obs"]["std"]),
+                        ("act_min_bound", out["act_min_bound"]), ("act_max_bound", out["act_max_bound"])):
+        if not all(np.isfinite(values)) or (key.endswith("std") and min(values, default=1.0) <= 0):
+            raise CalvinFormatError(f"{path}: key {key!r} must hold finite numbers"
+                                    f"{' > 0' if key.endswith('std') else ''}, got {values}")
     return out
 
 
 def load_segments(path: Path) -> np.ndarray:
+    """ep_start_end_ids.npy -> (N, 2) int64 inclusive [start, end] rows, sorted by start."""
     if not path.is_file():
         raise FileNotFoundError(f"CALVIN segment file not found: {path}")
-    segs = np.asarray(np.load(path), dtype=np.int64).reshape(-1, 2)
+    expected = "an (N, 2) int array of inclusive [start, end] frame ids"
+    raw = load_npy(path, expected)
+    if raw.dtype.kind not in "iu" or raw.size % 2:
+        raise CalvinFormatError(f"{path}: holds a {raw.dtype} array of shape {raw.shape}; expected {expected}")
+    segs = np.asarray(raw, dtype=np.int64).reshape(-1, 2)
     if len(segs) == 0:
         raise CalvinFormatError(f"{path}: no segments")
     segs = segs[np.argsort(segs[:, 0], kind="stable")]
@@ -76,28 +90,27 @@ def naming_pattern(split_dir: Path) -> tuple[str, int]:
 
 
 def load_lang_file(path: Path) -> dict:
+    """auto_lang_ann.npy -> its dict, checked for `language.ann`, `language.task`, `info.indx`."""
     if not path.is_file():
         raise FileNotFoundError(f"CALVIN language annotation file not found: {path}")
-    ann = np.load(path, allow_pickle=True)
-    ann = (
-        ann.item()
-        if isinstance(ann, np.ndarray) and ann.dtype == object and ann.shape == ()
-        else ann
-    )
+    ann = load_pickled_npy(path, "a pickled dict with keys language.ann, language.task, info.indx")
     if not isinstance(ann, dict):
         raise CalvinFormatError(f"{path}: expected a pickled dict")
     for outer, inner in (("language", "ann"), ("language", "task"), ("info", "indx")):
-        if outer not in ann or inner not in ann[outer]:
+        if outer not in ann or not isinstance(ann[outer], dict) or inner not in ann[outer]:
             raise CalvinFormatError(f"{path}: missing key '{outer}.{inner}'")
+    indx = ann["info"]["indx"]
+    if any(np.shape(pair) != (2,) for pair in indx):
+        raise CalvinFormatError(f"{path}: key 'info.indx' must hold (start, end) pairs")
     return ann
 
 
 def load_scene_info(path: Path) -> dict[str, tuple[int, int]]:
+    """scene_info.npy -> {scene: (first, last)}; {} when the file is absent (it is optional)."""
     if not path.is_file():
         return {}  # optional (validation folders of the official splits lack it)
-    info = np.load(path, allow_pickle=True)
-    info = info.item() if isinstance(info, np.ndarray) and info.shape == () else info
-    if not isinstance(info, dict):
+    info = load_pickled_npy(path, "a pickled dict {scene: [first, last]}")
+    if not isinstance(info, dict) or any(np.shape(v) != (2,) for v in info.values()):
         raise CalvinFormatError(f"{path}: expected a pickled dict {{scene: [first, last]}}")
     return {str(k): (int(v[0]), int(v[1])) for k, v in info.items()}
 

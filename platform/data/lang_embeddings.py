@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from .cache import CalvinFormatError
+from .errors import load_pickled_npy
 
 
 def read_validation_embeddings(path: Path) -> tuple[list[str], np.ndarray]:
     """Sentences and (K, D) embeddings of a CALVIN `validation/<folder>/embeddings.npy`."""
-    data = np.load(path, allow_pickle=True)
-    data = data.item() if isinstance(data, np.ndarray) and data.dtype == object and data.shape == () else data
+    data = load_pickled_npy(path, "a pickled dict {task: {'emb', 'ann'}}")
     if not isinstance(data, dict):
         raise CalvinFormatError(f"{path}: expected a pickled dict {{task: {{'emb', 'ann'}}}}")
     texts: list[str] = []

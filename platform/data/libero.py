@@ -40,7 +40,8 @@ import numpy as np
 from platform.config.libero import LiberoDataConfig
 
 from . import keys as K
-from .cache import build_cache_once
+from .cache import build_cache_once, check_finite
+from .errors import DatasetError
 from .goal_sampling import goal_frames, goal_offsets
 from .windows import WindowIndex
 
@@ -50,7 +51,7 @@ __all__ = ["LiberoDataConfig", "LiberoDataset", "LiberoFormatError", "language_f
 _DEMO = re.compile(r"^demo_(\d+)$")
 
 
-class LiberoFormatError(ValueError):
+class LiberoFormatError(DatasetError):
     """A LIBERO HDF5 file that does not have the official layout (names the file and key)."""
 
 
@@ -62,16 +63,23 @@ def language_from_bddl(text: str) -> str:
     return " ".join(m.group(1).split()).strip().lower()
 
 
-def sparse_label_split(n_demos: int, fraction: float, seed: int, task_index: int) -> np.ndarray:
+def task_name(path: Path) -> str:
+    """LIBERO's name of the task a demo file holds: the file name without `_demo.hdf5`."""
+    return path.stem.removesuffix("_demo")
+
+
+def sparse_label_split(n_demos: int, fraction: float, seed: int, task: str) -> np.ndarray:
     """(n_demos,) bool: which demos of one task keep their language label.
 
     ceil(fraction * n) demos (at least one when fraction > 0), picked by a permutation seeded
-    with (seed, task_index), so the split is fixed per task and independent of file order.
+    with (seed, the task's name), so the split is fixed per task and independent of which
+    other files lie beside it and how they sort.
     """
     if n_demos == 0 or fraction <= 0.0:
         return np.zeros(n_demos, dtype=bool)
     k = min(n_demos, max(1, math.ceil(fraction * n_demos - 1e-9)))
-    chosen = np.random.default_rng([seed, task_index, 7]).permutation(n_demos)[:k]
+    key = int.from_bytes(hashlib.sha256(task.encode()).digest()[:8], "little")
+    chosen = np.random.default_rng([seed, key, 7]).permutation(n_demos)[:k]
     out = np.zeros(n_demos, dtype=bool)
     out[chosen] = True
     return out
@@ -140,7 +148,12 @@ def _demo_arrays(demo, path: Path, cfg: LiberoDataConfig) -> dict[str, np.ndarra
         ee = [np.asarray(_need(obs, "ee_states", path))]
     parts = ee + [np.asarray(_need(obs, "gripper_states", path)),
                   np.asarray(_need(obs, "joint_states", path))]
-    robot = np.concatenate([p.reshape(n, -1) for p in parts], axis=1).astype(np.float32)
+    try:
+        robot = np.concatenate([p.reshape(n, -1) for p in parts], axis=1).astype(np.float32)
+    except ValueError as err:
+        raise LiberoFormatError(f"{path}: {demo.name}/obs proprio keys differ in length from "
+                                f"{cfg.static_key} ({n} frames): {err}") from err
+    check_finite(robot, f"{path}: {demo.name}/obs", "ee_pos/ee_ori/gripper_states/joint_states")
     if robot.shape[1] != 15:
         raise LiberoFormatError(f"{path}: {demo.name}/obs proprio has {robot.shape[1]} dims, expected "
                                 "15 (ee_pos 3, ee_ori 3, gripper_states 2, joint_states 7)")
@@ -150,6 +163,7 @@ def _demo_arrays(demo, path: Path, cfg: LiberoDataConfig) -> dict[str, np.ndarra
         actions = np.asarray(_need(demo, "actions", path), dtype=np.float32)
         if actions.ndim != 2 or actions.shape[1] != 7:
             raise LiberoFormatError(f"{path}: {demo.name}/actions has shape {actions.shape}, expected (T, 7)")
+        check_finite(actions, f"{path}: {demo.name}", "actions")
         actions = actions.copy()
         actions[:, 6] = -actions[:, 6]  # LIBERO +1 close -> platform -1 close
     for key, arr in ((cfg.static_key, static), (cfg.gripper_key, gripper), ("actions", actions)):
@@ -200,9 +214,10 @@ class LiberoDataset(WindowIndex):
         self.demo_start = np.concatenate([[0], np.cumsum(self.demo_len)[:-1]]).astype(np.int64)
         self.demo_end = self.demo_start + self.demo_len - 1  # inclusive
         self.demo_labelled = np.zeros(len(demo_len), dtype=bool)
-        for t in range(len(self.task_lang)):
+        for t, path in enumerate(self.files):
             rows = np.flatnonzero(self.demo_task == t)
-            self.demo_labelled[rows] = sparse_label_split(len(rows), cfg.lang_fraction, cfg.split_seed, t)
+            self.demo_labelled[rows] = sparse_label_split(len(rows), cfg.lang_fraction, cfg.split_seed,
+                                                          task_name(path))
         self._arrays = self._load(handles)
         for _, demos in handles:
             demos[0].file.close()
@@ -210,6 +225,20 @@ class LiberoDataset(WindowIndex):
         n_win = np.maximum(0, self.demo_len - T + 1)
         self._index_windows(self.demo_start, n_win)
         lab = np.flatnonzero(self.demo_labelled & (n_win > 0))
+        labelled_task = np.zeros(len(self.files), dtype=bool)
+        labelled_task[self.demo_task[self.demo_labelled]] = True
+        windowed_task = np.zeros(len(self.files), dtype=bool)
+        windowed_task[self.demo_task[lab]] = True
+        silent = np.flatnonzero(labelled_task & ~windowed_task)  # labels that give no window
+        if len(silent):
+            t = int(silent[0])
+            short = [self.demo_name[i].split(":")[-1]
+                     for i in np.flatnonzero(self.demo_labelled & (self.demo_task == t))]
+            self.lang_problem = (
+                f"{self.files[t]}: the labelled demo(s) data/{', data/'.join(short)} of task "
+                f"{task_name(self.files[t])!r} are shorter than action_chunk={T} frames, so the "
+                f"task has no language window ({len(silent)} of {len(self.files)} tasks like it; "
+                f"data.libero.lang_fraction={cfg.lang_fraction} labels too few demos)")
         self.lang_demo = lab
         self.lang_text = [self.task_lang[self.demo_task[i]] for i in lab]
         self.lang_start = self.demo_start[lab]
@@ -229,8 +258,14 @@ class LiberoDataset(WindowIndex):
         cfg = self.cfg
         self._cache_path: Path | None = None
         if not cfg.use_cache:
-            parts = [_demo_arrays(d, p, cfg) for p, demos in handles for d in demos]
-            return {k: np.concatenate([x[k] for x in parts]) for k in parts[0]}
+            parts = [(p, d, _demo_arrays(d, p, cfg)) for p, demos in handles for d in demos]
+            first = parts[0][2]
+            for p, d, arr in parts:  # the cache build checks the same (_write_cache)
+                for k, v in arr.items():
+                    if v.shape[1:] != first[k].shape[1:]:
+                        raise LiberoFormatError(f"{p}: {d.name}: {k} frames are {v.shape[1:]}, "
+                                                f"other demos {first[k].shape[1:]}")
+            return {k: np.concatenate([x[k] for _, _, x in parts]) for k in first}
         root = Path(cfg.path)
         base = Path(cfg.cache_dir) if cfg.cache_dir else (root if root.is_dir() else root.parent) / ".cache_libero"
         fingerprint = self._fingerprint()

@@ -82,5 +82,12 @@ def main(argv: list[str] | None = None) -> int:
             for key, dist in spec.params.items():
                 print(f"  {key}: {dist}")
         return 0
-    run_sweep(spec, base_layers, args.sweep, sweep_dir, base_cfg, plans)
+    from platform.locks import DirLockedError
+    from platform.tracking import TrackingUnavailable
+
+    try:
+        run_sweep(spec, base_layers, args.sweep, sweep_dir, base_cfg, plans)
+    except (DirLockedError, TrackingUnavailable) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     return 0

@@ -34,8 +34,17 @@ def run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir:
     """Run (or resume) the sweep's trials on Ray Tune and build the results table.
 
     `plans` are the grid trials the driver resolved (platform.sweep.trials.plan_trials); an
-    optuna search resolves its trials as Optuna suggests them.
+    optuna search resolves its trials as Optuna suggests them. One driver per sweep dir: a
+    second one stops at once, naming the first's PID (platform/locks.py).
     """
+    from platform.locks import exclusive_dir
+
+    with exclusive_dir(sweep_dir, "sweep", resume=True):  # re-running a sweep always resumes
+        return _run_sweep(spec, base_layers, source, sweep_dir, base_cfg, plans)
+
+
+def _run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir: Path,
+               base_cfg: ExperimentConfig, plans: list[TrialPlan]) -> dict:
     import ray
     from ray import tune
 

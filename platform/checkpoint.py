@@ -1,7 +1,7 @@
 """The checkpoint contract: one directory that alone rebuilds the policy, written atomically.
 
 Layout of `<run>/checkpoints/step_0000500/`:
-  policy.pt        EMA weights (what evaluation uses) and the raw weights
+  policy.pt        EMA weights (what evaluation uses), the raw weights and the policy's name
   config.yaml      the resolved ExperimentConfig
   stats.json       dataset normalisation statistics (also inside the policy's buffers)
   trainer.ckpt     full Lightning state (optimiser, scheduler, EMA, step) for `--resume`
@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
-import tempfile
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,11 @@ import torch
 from platform.files import atomic_write_text
 
 LATEST = "LATEST"
+TMP_PREFIX = ".tmp_"  # .tmp_step_0000500_<pid>_<random>: a write in progress (or interrupted)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used as asked (names the file, the key, what was expected)."""
 
 
 def step_dir_name(step: int) -> str:
@@ -43,8 +49,11 @@ def write_checkpoint(
     `trainer_save(path)` writes the Lightning trainer state, if resuming should be possible.
     """
     ckpt_root.mkdir(parents=True, exist_ok=True)
+    remove_stale_temp_dirs(ckpt_root)
     final = ckpt_root / step_dir_name(step)
-    tmp = Path(tempfile.mkdtemp(dir=ckpt_root, prefix=f".tmp_{final.name}_"))
+    # mkdir (not mkdtemp, which makes it 0700): the step dir gets the umask's permissions
+    tmp = ckpt_root / f"{TMP_PREFIX}{final.name}_{os.getpid()}_{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
     try:
         torch.save(weights, tmp / "policy.pt")
         (tmp / "config.yaml").write_text(config_yaml)
@@ -63,6 +72,25 @@ def write_checkpoint(
         if old != final:
             shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def remove_stale_temp_dirs(ckpt_root: Path) -> list[Path]:
+    """Delete the temp dirs of checkpoint writes whose process is gone (killed mid-write);
+    returns them. A live writer's dir (another PID still running) is left alone."""
+    removed = []
+    for tmp in ckpt_root.glob(f"{TMP_PREFIX}step_*"):
+        m = re.fullmatch(r"\.tmp_step_\d+_(\d+)_[0-9a-f]{8}", tmp.name)
+        if m and int(m.group(1)) != os.getpid():  # an older name (no PID) is always stale
+            try:
+                os.kill(int(m.group(1)), 0)  # raises if no such process
+                continue  # a live writer (the run-dir lock normally rules this out)
+            except ProcessLookupError:
+                pass
+            except PermissionError:  # another user's live process
+                continue
+        shutil.rmtree(tmp, ignore_errors=True)
+        removed.append(tmp)
+    return removed
 
 
 def step_of(ckpt: Path) -> int:
@@ -93,6 +121,40 @@ def resolve_checkpoint_dir(path: str | Path) -> Path:
     )
 
 
+def load_weights(ckpt: Path) -> dict[str, Any]:
+    """`policy.pt` of a step dir: {"ema", "weights"}; CheckpointError when it is unreadable."""
+    path = Path(ckpt) / "policy.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint weights not found")
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises RuntimeError, EOFError, UnpicklingError, ...
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(err).__name__}: {first}); "
+                              "expected the torch file write_checkpoint saves (truncated copy?)") from err
+    if not isinstance(saved, dict) or not isinstance(saved.get("weights"), dict):
+        raise CheckpointError(f"{path}: missing key 'weights' (has {sorted(saved) if isinstance(saved, dict) else type(saved).__name__}); "
+                              "expected {'ema': state_dict, 'weights': state_dict}")
+    return saved
+
+
+def fit_state_dict(policy, state: dict[str, Any], source: str, what: str) -> None:
+    """Load `state` into `policy` strictly; CheckpointError saying whose weights they are not."""
+    own = policy.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = [f"{k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}"
+              for k in own if k in state and own[k].shape != state[k].shape]
+    if missing or unexpected or shapes:
+        kind = ("weights of another policy or architecture" if missing or unexpected
+                else "weights of another size of this policy")
+        raise CheckpointError(
+            f"{source}: {kind}: they do not fit {what} ({len(missing)} missing keys, e.g. "
+            f"{missing[:3]}; {len(unexpected)} unexpected keys, e.g. {unexpected[:3]}; "
+            f"{len(shapes)} shape mismatches, e.g. {shapes[:2]})")
+    policy.load_state_dict(state)
+
+
 def load_policy(path: str | Path, use_ema: bool = True):
     """Rebuild a policy from a checkpoint directory alone; returns (policy, ExperimentConfig)."""
     from models.registry import build_policy
@@ -101,8 +163,28 @@ def load_policy(path: str | Path, use_ema: bool = True):
     ckpt = resolve_checkpoint_dir(path)
     cfg = from_resolved_dict(read_yaml(ckpt / "config.yaml"), source=str(ckpt / "config.yaml"))
     policy = build_policy(cfg.policy, cfg.model)
-    weights = torch.load(ckpt / "policy.pt", map_location="cpu", weights_only=True)
+    weights = load_weights(ckpt)
+    if weights.get("policy", cfg.policy) != cfg.policy:  # written since the key exists
+        raise CheckpointError(f"{ckpt / 'policy.pt'}: key 'policy' says these are weights of policy "
+                              f"{weights['policy']!r}, but {ckpt / 'config.yaml'} says {cfg.policy!r}")
     key = "ema" if use_ema and weights.get("ema") is not None else "weights"
-    policy.load_state_dict(weights[key])
+    fit_state_dict(policy, weights[key], f"{ckpt / 'policy.pt'} (key {key!r})",
+                   f"policy {cfg.policy!r} (preset {cfg.model_preset!r}) of {ckpt / 'config.yaml'}")
     policy.eval()
     return policy, cfg
+
+
+def checkpoint_layers(ckpt: Path, overrides: list[str]) -> list:
+    """The config layers of a trained checkpoint plus `--set` overrides; a `policy` or
+    `model_preset` override is a ConfigError saying so (the saved model section would
+    otherwise be read against the other policy's schema and blame one of its keys)."""
+    from platform.config import ConfigError, config_layers, parse_overrides, read_yaml
+
+    saved = read_yaml(ckpt / "config.yaml")
+    for key, value in parse_overrides(overrides):
+        if key in ("policy", "model_preset") and value != saved.get(key):
+            raise ConfigError(
+                f"--set {key}={value}: {ckpt / 'config.yaml'} was trained as {key} "
+                f"{saved.get(key)!r}; a trained checkpoint's {key} cannot change (train a new run "
+                f"with --set {key}={value} instead)")
+    return config_layers(ckpt / "config.yaml", overrides)

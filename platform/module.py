@@ -71,6 +71,22 @@ def ema_decay(step: int, power: float, max_decay: float) -> float:
     return min(max_decay, 1.0 - (1.0 + step) ** (-power))
 
 
+class NonFiniteError(RuntimeError):
+    """Training produced a NaN or infinite loss or gradient; raised before the step applies.
+
+    `step` is the 1-based step that failed (the step its metrics would be logged at) and
+    `metrics` what it computed, so the caller can log the non-finite values as they were.
+    """
+
+    def __init__(self, step: int, what: list[str], metrics: dict[str, float]) -> None:
+        self.step, self.what, self.metrics = step, what, dict(metrics)
+        shown = ", ".join(f"{k}={metrics[k]}" for k in what if k in metrics) or ", ".join(what)
+        super().__init__(
+            f"step {step}: non-finite {shown}; training stopped before applying this step, so "
+            "no checkpoint holds it (the last one written is the last good state). Look for NaN "
+            "or huge values in the data this step read, or lower train.lr")
+
+
 class PolicyModule(L.LightningModule):
     """Wraps a Policy for Lightning; `ema_state` holds the evaluation weights."""
 
@@ -91,7 +107,19 @@ class PolicyModule(L.LightningModule):
         loss, metrics = self.policy.compute_loss(batch)
         self.last_metrics = {f"train/{k}": float(v) for k, v in metrics.items()}
         self.last_metrics["train/lr"] = float(self.optimizers().param_groups[0]["lr"])
+        bad = [k for k, v in self.last_metrics.items() if not math.isfinite(v)]
+        if bad or not bool(torch.isfinite(loss.detach())):
+            raise NonFiniteError(self.global_step + 1, bad or ["train/loss"], self.last_metrics)
         return loss
+
+    def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
+        """Refuse a non-finite gradient (before clipping, which would spread it over every
+        weight) and record the gradient norm as `train/grad_norm`."""
+        grads = [p.grad.detach() for p in self.policy.parameters() if p.grad is not None]
+        norm = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))) if grads else 0.0
+        self.last_metrics["train/grad_norm"] = norm
+        if not math.isfinite(norm):
+            raise NonFiniteError(self.global_step + 1, ["train/grad_norm"], self.last_metrics)
 
     def optimizer_step(self, *args: Any, **kwargs: Any) -> None:
         """Step the optimiser, then the EMA weights.

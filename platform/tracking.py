@@ -2,11 +2,16 @@
 
 All writes go through one `Tracker` per process with explicit run ids (no global active run),
 so a sweep driver can keep a parent run and one child run per trial open at once.
+
+A tracking server is checked before anything starts (`check_reachable`: one HTTP request with
+`tracking.connect_timeout_s`), and MLflow's own HTTP retry and timeout knobs are set from the
+config, since their defaults make one failed call block for about four minutes. During a
+run, metrics go through `platform.tracking_buffer.RunTracking`, so an outage never blocks
+training.
 """
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 from typing import Any
@@ -17,15 +22,57 @@ from platform.paths import PROJECT_ROOT
 PARENT_TAG = "mlflow.parentRunId"
 
 
+class TrackingUnavailable(RuntimeError):
+    """The tracking server does not answer (the message names the URI and the way out)."""
+
+
+def local_store_uri() -> str:
+    """The default store: SQLite in the repository (what an empty `tracking.uri` means)."""
+    return f"sqlite:///{PROJECT_ROOT / 'mlflow.db'}"
+
+
+def check_reachable(uri: str, timeout_s: float = 5.0) -> None:
+    """Raise TrackingUnavailable unless an http(s) tracking server answers within `timeout_s`
+    (any HTTP answer counts; other stores are local files and need no check)."""
+    import urllib.error
+    import urllib.request
+
+    if not uri.startswith(("http://", "https://")):
+        return
+    try:
+        urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout_s).close()
+    except urllib.error.HTTPError:
+        return  # it answered (a server without /health, or behind a proxy)
+    except (urllib.error.URLError, OSError, ValueError) as err:
+        reason = getattr(err, "reason", err)
+        raise TrackingUnavailable(
+            f"MLflow tracking server {uri} is not reachable ({reason}; waited at most "
+            f"{timeout_s:g} s); start it, or track to the local store instead: leave "
+            f"tracking.uri empty (drop --tracking-uri) to use {local_store_uri()}") from None
+
+
+def set_http_knobs(timeout_s: int = 10, max_retries: int = 2, backoff_factor: int = 1) -> None:
+    """MLflow's REST client settings, explicitly (its defaults: 120 s, 7 retries, factor 2)."""
+    os.environ["MLFLOW_HTTP_REQUEST_TIMEOUT"] = str(int(timeout_s))
+    os.environ["MLFLOW_HTTP_REQUEST_MAX_RETRIES"] = str(int(max_retries))
+    os.environ["MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR"] = str(int(backoff_factor))
+
+
 class Tracker:
     """A thin MLflow client bound to one tracking URI and experiment."""
 
-    def __init__(self, uri: str, experiment: str) -> None:
+    def __init__(self, uri: str, experiment: str, connect_timeout_s: float = 5.0,
+                 http: dict[str, int] | None = None) -> None:
+        """Check the server (TrackingUnavailable), set the HTTP knobs (`set_http_knobs`
+        keywords) and find or create the experiment."""
+        check_reachable(uri, connect_timeout_s)
+        set_http_knobs(**(http or {}))
         import mlflow
         from mlflow.tracking import MlflowClient
 
         os.environ.setdefault("MLFLOW_ENABLE_ASYNC_LOGGING", "false")
         mlflow.set_tracking_uri(uri)
+        self.experiment = experiment
         self.uri = uri
         self.client = MlflowClient(tracking_uri=uri)
         found = self.client.get_experiment_by_name(experiment)
@@ -72,17 +119,15 @@ class Tracker:
         for i in range(0, len(items), 100):
             self.client.log_batch(run_id, params=items[i : i + 100])
 
-    def log_metrics(self, run_id: str, metrics: dict[str, float], step: int | None = None) -> None:
-        """Log the finite numeric entries of `metrics` at `step`."""
+    def log_metrics(self, run_id: str, metrics: dict[str, float], step: int | None = None,
+                    timestamp_ms: int | None = None) -> None:
+        """Log the numeric entries of `metrics` at `step`; NaN and infinities are logged as
+        such (MLflow stores them), so a diverged run's curve shows where it diverged."""
         from mlflow.entities import Metric
         from mlflow.utils.time import get_current_time_millis
 
-        now = get_current_time_millis()
-        items = [
-            Metric(k, float(v), now, int(step or 0))
-            for k, v in metrics.items()
-            if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-        ]
+        now = get_current_time_millis() if timestamp_ms is None else int(timestamp_ms)
+        items = [Metric(k, float(v), now, int(step or 0)) for k, v in numeric(metrics).items()]
         for i in range(0, len(items), 1000):
             self.client.log_batch(run_id, metrics=items[i : i + 1000])
 
@@ -118,9 +163,22 @@ def log_checkpoint(tracker: Tracker, run_id: str, ckpt_dir: str | Path) -> None:
             tracker.log_artifact(run_id, Path(ckpt_dir) / name, "checkpoint")
 
 
+def numeric(metrics: dict[str, Any]) -> dict[str, float]:
+    """The entries of `metrics` that are numbers (bools and strings left out), as floats."""
+    return {k: float(v) for k, v in metrics.items()
+            if isinstance(v, int | float) and not isinstance(v, bool)}
+
+
 def tracker_for(cfg) -> Tracker:
-    """The tracker an ExperimentConfig asks for."""
-    return Tracker(cfg.tracking.resolved_uri(), cfg.tracking.experiment)
+    """The tracker an ExperimentConfig asks for (its server checked, its HTTP knobs set)."""
+    return tracker_from(cfg.tracking)
+
+
+def tracker_from(t) -> Tracker:
+    """The tracker of a TrackingConfig section."""
+    return Tracker(t.resolved_uri(), t.experiment, t.connect_timeout_s,
+                   {"timeout_s": t.http_timeout_s, "max_retries": t.http_max_retries,
+                    "backoff_factor": t.http_backoff_factor})
 
 
 def log_run_record(tracker: Tracker, run_id: str, config_yaml: str) -> None:

@@ -16,6 +16,7 @@ from platform.cli import add_cluster_args
 from platform.config import ConfigError
 from platform.pipeline.runner import PipelineRunner, default_out_dir
 from platform.pipeline.spec import load_pipeline
+from platform.tracking import TrackingUnavailable
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,6 +53,6 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {stage.name:<16} {stage.kind:<9} needs {deps:<30} {state} ({fp})")
             return 0
         return runner.run(only=args.only, force=tuple(args.force))
-    except ConfigError as err:
+    except (ConfigError, TrackingUnavailable) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -39,7 +39,7 @@ from platform.pipeline.fingerprint import (
 )
 from platform.pipeline.spec import PipelineSpec, StageResult, StageSpec
 from platform.pipeline.stages import EXECUTORS, outputs_exist
-from platform.tracking import Tracker, resume_or_start_run
+from platform.tracking import resume_or_start_run, tracker_from
 
 STAGE_FILE = "stage.json"
 
@@ -57,10 +57,11 @@ class PipelineRunner:
         if tracking_uri:
             self.cli_sets.append(f"tracking.uri={tracking_uri}")
         self.ray_address = ray_address
+        names = {f.name for f in dataclasses.fields(TrackingConfig)}
         tracking = dataclasses.replace(TrackingConfig(), **{
             k.split(".", 1)[1]: v for k, v in flat_sets(spec.overrides, self.cli_sets).items()
-            if k in ("tracking.uri", "tracking.experiment")})
-        self.tracker = Tracker(tracking.resolved_uri(), tracking.experiment)
+            if k.startswith("tracking.") and k.split(".", 1)[1] in names})
+        self.tracker = tracker_from(tracking)  # the server checked first, MLflow's knobs set
         self.code = code_version() if "code" in spec.fingerprint else ""
         self.results: dict[str, StageResult] = {}
         self.run_id = ""

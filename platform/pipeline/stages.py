@@ -183,21 +183,26 @@ def run_report(runner: Any, stage: StageSpec, fp: str, stage_run: str) -> StageR
 
 def train_seed(cfg: ExperimentConfig, run_dir: Path, evaluate: bool, tracker, run_id: str) -> dict:
     """Train (resuming if interrupted) and evaluate one seed; reuse its result if finished."""
-    from platform.tracking import log_checkpoint
+    from platform.tracking_buffer import RunTracking
     from platform.train import run_experiment
 
     done = run_dir / "result.json"
-    if done.is_file():
-        print(f"[pipeline] {run_dir}: already finished, reusing its result", flush=True)
-        result = json.loads(done.read_text())
-    else:
-        out = run_experiment(cfg, run_dir, resume=True, evaluate=evaluate,
-                             on_metrics=lambda m, s: tracker.log_metrics(run_id, m, s))
-        result = {"checkpoint": out["checkpoint"],
-                  "metrics": {k: v for k, v in out.get("metrics", {}).items() if k != "details"}}
-        atomic_write_text(done, json.dumps(result, indent=1))
-    tracker.log_metrics(run_id, result["metrics"], cfg.train.max_steps)
-    log_checkpoint(tracker, run_id, result["checkpoint"])
+    # metrics through the journal and its writer: a server outage never stops the training
+    tracking = RunTracking(tracker, run_id, run_dir, cfg.tracking.retry_s, cfg.tracking.flush_timeout_s)
+    try:
+        if done.is_file():
+            print(f"[pipeline] {run_dir}: already finished, reusing its result", flush=True)
+            result = json.loads(done.read_text())
+        else:
+            out = run_experiment(cfg, run_dir, resume=True, evaluate=evaluate,
+                                 on_metrics=tracking.log_metrics)
+            result = {"checkpoint": out["checkpoint"],
+                      "metrics": {k: v for k, v in out.get("metrics", {}).items() if k != "details"}}
+            atomic_write_text(done, json.dumps(result, indent=1))
+        tracking.log_metrics(result["metrics"], cfg.train.max_steps)
+        tracking.log_checkpoint(result["checkpoint"])
+    finally:
+        tracking.finish(status=None)  # the stage ends the run
     return result
 
 

@@ -3,7 +3,10 @@
 A trial's child run logs the trial's plan (the YAML it trains) as params and `config.yaml`,
 the swept params as `sweep.<key>`, its metric history, and at the end its artifacts and
 checkpoint. The trial -> run id map is kept in `mlflow_runs.json` (written atomically), so a
-resumed sweep reuses the runs of its trials.
+resumed sweep reuses the runs of its trials. Metrics, artifacts and the final status go
+through a `RunTracking` journal per trial (`<sweep>/trials/<key>/tracking/`), so a tracking
+server that goes down stops no trial and loses nothing: `python -m platform.replay <sweep dir>`
+sends what it could not take (and creates the runs of trials that started while it was down).
 """
 
 from __future__ import annotations
@@ -12,15 +15,19 @@ import json
 from pathlib import Path
 from typing import Any
 
+from platform.config import from_yaml
 from platform.files import atomic_write_text
 from platform.sweep.trials import read_plan
+
+# how long the end of one trial waits for an unreachable server (Tune's loop waits with it)
+TRIAL_FLUSH_S = 10.0
 
 
 def trial_tracker(tracker: Any, parent_id: str, sweep_dir: Path) -> Any:
     """A `ray.tune.Callback` that mirrors the sweep's trials as MLflow child runs."""
     from ray import tune
 
-    from platform.tracking import log_checkpoint, log_run_record
+    from platform.tracking import PARENT_TAG, log_run_record
 
     runs_file = sweep_dir / "mlflow_runs.json"
 
@@ -29,40 +36,54 @@ def trial_tracker(tracker: Any, parent_id: str, sweep_dir: Path) -> Any:
 
         def __init__(self) -> None:
             self.runs: dict[str, str] = json.loads(runs_file.read_text()) if runs_file.is_file() else {}
+            self.journals: dict[str, Any] = {}  # trial key -> RunTracking
 
         def on_trial_start(self, iteration, trials, trial, **info) -> None:
+            from platform.tracking_buffer import RunTracking
+
             key = trial.config["trial"]["key"]
-            if key in self.runs and tracker.run_exists(self.runs[key]):
-                return
             plan = read_plan(sweep_dir, trial.config["trial"]["runs"][0])
-            run_id = tracker.start_run(key, parent_run_id=parent_id, tags={"kind": "trial"})
-            log_run_record(tracker, run_id, plan.config_yaml)
-            tracker.log_params(run_id, {f"sweep.{k}": v for k, v in plan.params.items()})
-            self.runs[key] = run_id
-            atomic_write_text(runs_file, json.dumps(self.runs, indent=1))
+            tc = from_yaml(plan.config_yaml, f"plans/{plan.key}.yaml").tracking
+            tags = {"kind": "trial", PARENT_TAG: parent_id}
+            offline = False
+            try:
+                if not (key in self.runs and tracker.run_exists(self.runs[key])):
+                    run_id = tracker.start_run(key, parent_run_id=parent_id, tags={"kind": "trial"})
+                    log_run_record(tracker, run_id, plan.config_yaml)
+                    tracker.log_params(run_id, {f"sweep.{k}": v for k, v in plan.params.items()})
+                    self.runs[key] = run_id
+                    atomic_write_text(runs_file, json.dumps(self.runs, indent=1))
+            except Exception as err:  # the server is down: the trial runs, replay creates its run
+                print(f"[sweep] trial {key}: MLflow run not created ({type(err).__name__}); "
+                      f"its metrics are kept for python -m platform.replay {sweep_dir}", flush=True)
+                self.runs.pop(key, None)
+                offline = True
+            run_id = self.runs.get(key, f"offline-{key}")
+            self.journals[key] = RunTracking(tracker, run_id, sweep_dir / "trials" / key, tc.retry_s,
+                                             TRIAL_FLUSH_S, key, tags, offline=offline)
 
         def on_trial_result(self, iteration, trials, trial, result, **info) -> None:
-            run_id = self.runs.get(trial.config["trial"]["key"])
-            if run_id:
+            journal = self.journals.get(trial.config["trial"]["key"])
+            if journal is not None:
                 metrics = {k: v for k, v in result.items() if k.startswith(("train/", "eval/"))}
-                tracker.log_metrics(run_id, metrics, int(result.get("step", iteration)))
+                journal.log_metrics(metrics, int(result.get("step", iteration)))
 
         def on_trial_complete(self, iteration, trials, trial, **info) -> None:
-            run_id = self.runs.get(trial.config["trial"]["key"])
+            journal = self.journals.pop(trial.config["trial"]["key"], None)
             result = trial.last_result or {}
-            if not run_id:
+            if journal is None:
                 return
             run_dir = Path(result.get("run_dir", ""))
             for name in ("config.yaml", "eval.json", "result.json"):
                 if (run_dir / name).is_file():
-                    tracker.log_artifact(run_id, run_dir / name)
+                    journal.log_artifact(run_dir / name)
             if result.get("checkpoint") and Path(result["checkpoint"]).is_dir():
-                log_checkpoint(tracker, run_id, result["checkpoint"])
-            tracker.end_run(run_id, "FINISHED")
+                journal.log_checkpoint(result["checkpoint"])
+            journal.finish("FINISHED")
 
         def on_trial_error(self, iteration, trials, trial, **info) -> None:
-            run_id = self.runs.get(trial.config["trial"]["key"])
-            if run_id:
-                tracker.end_run(run_id, "FAILED")
+            journal = self.journals.pop(trial.config["trial"]["key"], None)
+            if journal is not None:
+                journal.finish("FAILED")
 
     return TrialTracker()

@@ -30,8 +30,10 @@ def default_run_dir(cfg: ExperimentConfig) -> Path:
 def build_sampler(cfg: ExperimentConfig):
     """The dataset and its deterministic step-indexed batch sampler."""
     from platform.data.batching import PlayBatchSampler
+    from platform.data.windows import check_language
 
     dataset = benchmarks.dataset(cfg)
+    check_language(dataset, cfg.train.batch_lang)  # no language lost without a word
     batch_lang = cfg.train.batch_lang if dataset.len_lang > 0 else 0
     sampler = PlayBatchSampler(dataset, cfg.train.batch_vis, batch_lang, seed=cfg.seed)
     return dataset, sampler
@@ -40,23 +42,13 @@ def build_sampler(cfg: ExperimentConfig):
 def init_weights_from(policy, source: str, which: str = "ema") -> Path:
     """Load another checkpoint's weights ("ema" or "weights") into `policy`; strict by name and
     shape, so a changed architecture stops with the offending keys named. Returns the dir."""
-    import torch
-
-    from platform.checkpoint import resolve_checkpoint_dir
+    from platform.checkpoint import fit_state_dict, load_weights, resolve_checkpoint_dir
 
     ckpt = resolve_checkpoint_dir(resolve_path(source))
-    saved = torch.load(ckpt / "policy.pt", map_location="cpu", weights_only=True)
-    state = saved.get(which) if saved.get(which) is not None else saved["weights"]
-    own = policy.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    shapes = [k for k in own if k in state and own[k].shape != state[k].shape]
-    if missing or unexpected or shapes:
-        raise ValueError(
-            f"train.init_from {ckpt}: weights do not fit this policy (missing {missing[:5]}, "
-            f"unexpected {unexpected[:5]}, shape mismatch {shapes[:5]})"
-        )
-    policy.load_state_dict(state)
+    saved = load_weights(ckpt)
+    key = which if saved.get(which) is not None else "weights"
+    fit_state_dict(policy, saved[key], f"train.init_from {ckpt / 'policy.pt'} (key {key!r})",
+                   "the policy this config builds")
     print(f"[train] initialised from {ckpt} ({which} weights)", flush=True)
     return ckpt
 
@@ -71,13 +63,18 @@ def _make_callback(cfg, run_dir: Path, config_yaml: str, stats: dict, on_metrics
 
         def __init__(self) -> None:
             self.t0 = time.time()
-            self.last_step_logged = -1
+            self.first_step = 0
+
+        def on_train_start(self, trainer, module) -> None:
+            # a resumed run starts at its checkpoint's step: its speed counts from there
+            self.t0, self.first_step = time.time(), trainer.global_step
 
         def save(self, trainer, module) -> None:
             step = trainer.global_step
             write_checkpoint(
-                run_dir / "checkpoints", step, module.export_weights(), config_yaml, stats,
-                trainer_save=lambda p: trainer.save_checkpoint(p),
+                run_dir / "checkpoints", step,
+                {**module.export_weights(), "policy": cfg.policy, "model_preset": cfg.model_preset},
+                config_yaml, stats, trainer_save=lambda p: trainer.save_checkpoint(p),
             )
 
         def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
@@ -86,7 +83,8 @@ def _make_callback(cfg, run_dir: Path, config_yaml: str, stats: dict, on_metrics
             if step % tc.log_every == 0 or step == tc.max_steps:
                 metrics = dict(module.last_metrics)
                 elapsed = time.time() - self.t0
-                metrics["train/steps_per_s"] = step / max(elapsed, 1e-9) if step else 0.0
+                done = step - self.first_step
+                metrics["train/steps_per_s"] = done / max(elapsed, 1e-9) if done else 0.0
                 if on_metrics is not None:
                     on_metrics(metrics, step)
                 parts = " ".join(
@@ -114,16 +112,25 @@ def train(
     With `resume`, training continues from the newest checkpoint's step with the same data
     order (batches are a function of (seed, step)) and the restored optimiser, scheduler, EMA.
     """
+    from platform.locks import exclusive_dir
+
+    with exclusive_dir(run_dir, "train", resume=resume):  # a second process stops at once
+        return _train(cfg, run_dir, resume, on_metrics)
+
+
+def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: MetricsFn | None) -> Path:
     import lightning as L
     import torch
 
     from models.registry import build_policy
-    from platform.checkpoint import latest_checkpoint, step_of
-    from platform.module import PolicyModule, StepBatches
+    from platform.checkpoint import latest_checkpoint, remove_stale_temp_dirs, step_of
+    from platform.module import NonFiniteError, PolicyModule, StepBatches
 
     if cfg.train.num_threads > 0:
         torch.set_num_threads(cfg.train.num_threads)
     run_dir.mkdir(parents=True, exist_ok=True)
+    for tmp in remove_stale_temp_dirs(run_dir / "checkpoints") if (run_dir / "checkpoints").is_dir() else []:
+        print(f"[train] removed {tmp.name}, left by an interrupted checkpoint write", flush=True)
     config_yaml = dump_yaml(cfg)
     (run_dir / "config.yaml").write_text(config_yaml)
     dataset, sampler = build_sampler(cfg)
@@ -172,7 +179,12 @@ def train(
         callbacks=[_make_callback(cfg, run_dir, config_yaml, stats, on_metrics)],
         default_root_dir=str(run_dir),
     )
-    trainer.fit(module, train_dataloaders=loader, ckpt_path=ckpt_path)
+    try:
+        trainer.fit(module, train_dataloaders=loader, ckpt_path=ckpt_path)
+    except NonFiniteError as err:  # log what the failing step computed (NaN included), then stop
+        if on_metrics is not None:
+            on_metrics(err.metrics, err.step)
+        raise
     final = latest_checkpoint(run_dir / "checkpoints")
     assert final is not None
     return final
@@ -211,32 +223,56 @@ def main(argv: list[str] | None = None) -> int:
     cfg = cli_config(args.config, args.overrides + apply_cluster_args(args))
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
 
-    from platform.tracking import log_checkpoint, log_run_record, resume_or_start_run, tracker_for
+    from platform.config import ConfigError
+    from platform.data.errors import DatasetError
+    from platform.locks import DirLockedError, exclusive_dir
+    from platform.tracking import TrackingUnavailable
 
-    tracker = tracker_for(cfg)
-    run_id, new = resume_or_start_run(tracker, run_dir / "mlflow_run_id", f"{cfg.name}-seed{cfg.seed}",
+    try:
+        # held before the tracking run exists: a second process must not touch mlflow_run_id
+        with exclusive_dir(run_dir, "train", resume=args.resume):
+            return _tracked_main(cfg, run_dir, args)
+    except (ConfigError, DatasetError, DirLockedError, TrackingUnavailable, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except Exception as err:
+        # checked through sys.modules: importing them here (torch, lightning) would delay
+        # the one-line report of a missing tracking server by seconds
+        for module, name, code in (("platform.checkpoint", "CheckpointError", 2),
+                                   ("platform.module", "NonFiniteError", 1)):
+            if module in sys.modules and isinstance(err, getattr(sys.modules[module], name)):
+                print(f"error: {err}", file=sys.stderr)
+                return code
+        raise
+
+
+def _tracked_main(cfg: ExperimentConfig, run_dir: Path, args: argparse.Namespace) -> int:
+    """`main` inside the run-dir lock: one MLflow run, its metrics through RunTracking."""
+    from platform.tracking import log_run_record, numeric, resume_or_start_run, tracker_for
+    from platform.tracking_buffer import RunTracking
+
+    tracker = tracker_for(cfg)  # TrackingUnavailable within tracking.connect_timeout_s
+    name = f"{cfg.name}-seed{cfg.seed}"
+    run_id, new = resume_or_start_run(tracker, run_dir / "mlflow_run_id", name,
                                       tags={"kind": "train"}, resume=args.resume)
     if new:
         log_run_record(tracker, run_id, dump_yaml(cfg))
+    tc = cfg.tracking
+    tracking = RunTracking(tracker, run_id, run_dir, tc.retry_s, tc.flush_timeout_s, name, {"kind": "train"})
     try:
-        result = run_experiment(
-            cfg, run_dir, resume=args.resume, evaluate=not args.no_eval,
-            on_metrics=lambda m, s: tracker.log_metrics(run_id, m, s),
-        )
+        result = run_experiment(cfg, run_dir, resume=args.resume, evaluate=not args.no_eval,
+                                on_metrics=tracking.log_metrics)
         if "metrics" in result:
-            tracker.log_metrics(run_id, _numeric(result["metrics"]), cfg.train.max_steps)
-        log_checkpoint(tracker, run_id, result["checkpoint"])
+            tracking.log_metrics(numeric(result["metrics"]), cfg.train.max_steps)
+        tracking.log_checkpoint(result["checkpoint"])
     except BaseException:
-        tracker.end_run(run_id, "FAILED")
+        tracking.finish("FAILED")  # bounded by flush_timeout_s, never by the server
         raise
-    tracker.end_run(run_id)
+    synced = tracking.finish("FINISHED")
     print(json.dumps(result.get("metrics", {}), indent=1))
-    print(f"checkpoint: {result['checkpoint']}\nmlflow run: {run_id} ({tracker.uri})")
+    print(f"checkpoint: {result['checkpoint']}\nmlflow run: {run_id} ({tracker.uri})"
+          + ("" if synced else f" -- not synced; python -m platform.replay {run_dir}"))
     return 0
-
-
-def _numeric(metrics: dict) -> dict[str, float]:
-    return {k: v for k, v in metrics.items() if isinstance(v, int | float) and not isinstance(v, bool)}
 
 
 if __name__ == "__main__":

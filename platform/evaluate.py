@@ -17,23 +17,33 @@ from pathlib import Path
 import numpy as np
 
 from platform import benchmarks
-from platform.config import ConfigError, ExperimentConfig, build_config, config_layers, load_config
+from platform.config import ConfigError, ExperimentConfig, build_config, load_config
 
 
 class PolicyRunner:
     """Adapts a torch Policy to the protocol's numpy `act_fn` (batched, no grad, EMA weights)."""
 
-    def __init__(self, policy, device: str = "cpu") -> None:
+    def __init__(self, policy, device: str = "cpu", batched: bool = False) -> None:
+        """`batched`: one inference call for all rows; else one per row, so a row's actions
+        do not depend on the other rows (batch size changes float reductions)."""
         import torch
 
         self.torch = torch
         self.policy = policy.to(device).eval()
         self.device = device
+        self.batched = batched
         cfg = policy.cfg
         self.chunk_shape = (cfg.action_chunk, cfg.action_dim)
 
     def __call__(self, obs: dict, instructions: list[str], noise: np.ndarray) -> np.ndarray:
         """(n, T, A) action chunks for n environments."""
+        if self.batched or len(instructions) <= 1:
+            return self._predict(obs, instructions, noise)
+        return np.concatenate([self._predict({k: v[i : i + 1] for k, v in obs.items()},
+                                             instructions[i : i + 1], noise[i : i + 1])
+                               for i in range(len(instructions))])
+
+    def _predict(self, obs: dict, instructions: list[str], noise: np.ndarray) -> np.ndarray:
         from models.policy import Goal, Observation
 
         torch = self.torch
@@ -62,12 +72,18 @@ class PolicyRunner:
 
 def run_protocol(policy, cfg: ExperimentConfig, use_ray: bool = True) -> dict:
     """The evaluation protocol of `cfg`'s benchmark run on `policy`: {"metrics", "details"}."""
+    import torch
+
     bench = benchmarks.eval_benchmark(cfg)
-    if bench.check is not None:
-        bench.check(cfg)  # e.g. a missing simulator, before any worker or runner is built
-    runner = PolicyRunner(policy)
+    benchmarks.check_eval(cfg)  # e.g. a missing simulator or CLIP path, before any worker is built
+    runner = PolicyRunner(policy, batched=cfg.eval.batched_inference)
     policy.reset()
-    return bench.evaluate(runner, runner.chunk_shape, cfg, use_ray)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.eval.inference_threads)  # the same actions on any machine
+    try:
+        return bench.evaluate(runner, runner.chunk_shape, cfg, use_ray)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def evaluate_checkpoint(ckpt: str | Path, cfg: ExperimentConfig | None = None, use_ray: bool = True) -> dict:
@@ -151,6 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-ray", action="store_true", help="run workers in-process")
     parser.add_argument("--out", help="write the results JSON here")
     args = parser.parse_args(argv)
+    from platform.checkpoint import CheckpointError
+    from platform.data.errors import DatasetError
+
     if args.benchmark:
         args.overrides.insert(0, f"eval.benchmark={args.benchmark}")
     try:
@@ -164,14 +183,14 @@ def main(argv: list[str] | None = None) -> int:
             policy = build_policy(cfg.policy, cfg.model)
             result = evaluate_policy(policy, cfg, use_ray=not args.no_ray)
         elif args.checkpoint:
-            from platform.checkpoint import resolve_checkpoint_dir
+            from platform.checkpoint import checkpoint_layers, resolve_checkpoint_dir
 
             ckpt = resolve_checkpoint_dir(args.checkpoint)
-            cfg = benchmarks.finalize(build_config(config_layers(ckpt / "config.yaml", args.overrides)))
+            cfg = benchmarks.finalize(build_config(checkpoint_layers(ckpt, args.overrides)))
             result = evaluate_checkpoint(ckpt, cfg, use_ray=not args.no_ray)
         else:
             parser.error("give a checkpoint directory or --untrained CONFIG")
-    except (ConfigError, FileNotFoundError) as err:
+    except (ConfigError, FileNotFoundError, CheckpointError, DatasetError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if args.out:

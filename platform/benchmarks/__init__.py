@@ -14,6 +14,8 @@ Adding a benchmark: one folder (its config section dataclass, reader, env, proto
 
 from platform.benchmarks.base import Benchmark, Metrics, with_model_window
 from platform.benchmarks.registry import (
+    check_eval,
+    check_model_paths,
     data_benchmark,
     dataset,
     eval_benchmark,
@@ -26,5 +28,5 @@ from platform.benchmarks.registry import (
     unregister,
 )
 
-__all__ = ["Benchmark", "Metrics", "register", "unregister", "names", "get", "data_benchmark",
+__all__ = ["Benchmark", "Metrics", "check_eval", "check_model_paths", "register", "unregister", "names", "get", "data_benchmark",
            "eval_benchmark", "finalize", "metrics", "prepare", "dataset", "with_model_window"]

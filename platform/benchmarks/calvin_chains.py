@@ -49,8 +49,8 @@ def evaluate_chains(act_fn: ActFn, chunk_shape: tuple[int, int], cfg: Experiment
 
         init_ray()
     n_workers = min(ev.num_workers, ev.num_chains)
-    pool = WorkerPool(lambda: (factory,), n_workers, use_ray=use_ray,
-                      worker_cpus=ev.worker_cpus, max_restarts=ev.max_worker_restarts)
+    pool = WorkerPool(lambda: (factory,), n_workers, use_ray=use_ray, worker_cpus=ev.worker_cpus,
+                      max_restarts=ev.max_worker_restarts, worker_threads=ev.worker_threads)
     try:
         print(f"[eval] {len(chains)} {sequences} chains x {ev.chain_length} on {n_workers} {simulator} "
               f"workers, {ev.max_steps_per_task} steps per instruction", flush=True)

@@ -35,12 +35,18 @@ def instructions(cfg: ExperimentConfig) -> dict[str, str]:
 
 
 def check(cfg: ExperimentConfig) -> None:
-    """calvin_env must be importable (it is installed by hand from a git checkout)."""
+    """calvin_env must be importable and a git checkout (it is installed by hand from one)."""
+    from platform.envs.calvin_env import calvin_env_root, require_git_checkout
+
     try:
         import calvin_env  # noqa: F401
     except ImportError as err:
         raise ConfigError("eval.benchmark calvin_env needs the official calvin_env package "
                           "(README, 'Official CALVIN'); it is not importable") from err
+    try:
+        require_git_checkout(calvin_env_root(cfg.eval.calvin_env))
+    except (ImportError, FileNotFoundError) as err:
+        raise ConfigError(f"eval.benchmark calvin_env: {err}") from err
 
 
 def evaluate(act_fn: ActFn, chunk_shape: tuple[int, int], cfg: ExperimentConfig, use_ray: bool) -> dict:

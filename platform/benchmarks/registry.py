@@ -72,6 +72,30 @@ def eval_benchmark(cfg: ExperimentConfig) -> Benchmark:
     return _having(get(name), "evaluate", "eval.benchmark", "evaluation protocol")
 
 
+def check_eval(cfg: ExperimentConfig) -> None:
+    """What an evaluation of `cfg` needs, checked before any worker is built: the protocol's
+    own `check` (e.g. its simulator), then the local weights the policy loads lazily."""
+    bench = eval_benchmark(cfg)
+    if bench.check is not None:
+        bench.check(cfg)
+    check_model_paths(cfg)
+
+
+def check_model_paths(cfg: ExperimentConfig) -> None:
+    """ConfigError for a frozen CLIP encoder without its local weights: the policy builds
+    without them and would fail at its first prediction, after the simulators are up."""
+    enc = getattr(cfg.model, "encoder", None)
+    for key, user in (("clip_vision_path", "goal_encoder"), ("clip_text_path", "lang_encoder")):
+        if getattr(enc, user, None) != "clip":
+            continue
+        path = getattr(enc, key, "")
+        if not path or not Path(path).is_dir():
+            raise ConfigError(
+                f"model.encoder.{key}={path!r}: {'empty' if not path else 'no such directory'}, but "
+                f"model.encoder.{user} is 'clip', which needs local CLIP weights (a transformers "
+                f"save_pretrained directory); set --set model.encoder.{key}=DIR")
+
+
 def finalize(cfg: ExperimentConfig) -> ExperimentConfig:
     """Fill the fields the data benchmark derives (reader chunk and foresight from the model,
     dataset paths, ...); also checks that `eval.benchmark` names a protocol."""

@@ -70,8 +70,9 @@ def load_val_instructions(path: str | Path) -> dict[str, str]:
     if not path.is_file():
         raise FileNotFoundError(f"CALVIN validation annotations not found: {path}")
     if path.suffix == ".npy":
-        data = np.load(path, allow_pickle=True)
-        data = data.item() if isinstance(data, np.ndarray) and data.shape == () else data
+        from platform.data.errors import load_pickled_npy
+
+        data = load_pickled_npy(path, "a pickled dict {task: {'ann': [...]}}")
         if not isinstance(data, dict):
             raise ValueError(f"{path}: expected a pickled dict {{task: {{'ann': [...]}}}}")
         out = {}
@@ -111,6 +112,19 @@ def calvin_env_root(cfg: CalvinEnvConfig) -> Path:
     return root
 
 
+def require_git_checkout(root: Path) -> Path:
+    """The `.git` of the checkout `root` lies in (it or a folder above); FileNotFoundError
+    otherwise. calvin_env's Hydra config records the checkout's git HEAD through GitPython,
+    which fails deep inside Hydra (InvalidGitRepositoryError) for a copied folder."""
+    for folder in (root, *root.parents):
+        if (folder / ".git").exists():  # a folder, or a file for worktrees and submodules
+            return folder / ".git"
+    raise FileNotFoundError(
+        f"{root}: calvin_env is not a git checkout (no .git in it or any folder above); its "
+        "Hydra config reads the checkout's git HEAD, so a copy without .git fails inside Hydra. "
+        "Clone it: git clone https://github.com/mees/calvin_env (README, 'Official CALVIN')")
+
+
 class CalvinEnvAdapter(EnvAdapter):
     """calvin_env's PlayTableSimEnv with our observation dict and CALVIN's reset from symbols."""
 
@@ -122,6 +136,7 @@ class CalvinEnvAdapter(EnvAdapter):
 
         self.cfg = cfg or CalvinEnvConfig()
         root = calvin_env_root(self.cfg)
+        require_git_checkout(root)
         overrides = ["cameras=static_and_gripper", f"scene={self.cfg.scene}",
                      f"env.use_egl={str(self.cfg.use_egl).lower()}", "env.show_gui=false",
                      "env.use_vr=false", "env.use_scene_info=true"]

@@ -12,9 +12,10 @@ here depends on it. `act_fn` may have a `reset(rows)` method: it is called befor
 prediction of every new instruction with a (n,) bool mask of the rows that start one, which is
 how CALVIN's per-instruction `model.reset()` reaches a policy batched across environments.
 
-Each chain's sampler noise comes from its own seeded generator, so results do not depend
-on which worker ran a chain or on what else was in the inference batch (up to float
-reduction order in batched matmuls).
+Each chain's sampler noise comes from its own seeded generator and the policy acts on each
+chain's row alone (platform/eval/scheduler.py), so results do not depend on which worker ran
+a chain or how many workers there were; each chain's details end with the robot state it
+stopped in (`final_robot_obs`), which is where two runs that diverged would show it first.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ class ChainState:
     steps_in_task: int = 0
     successes: int = 0
     task_log: list = field(default_factory=list)
+    final_robot_obs: list | None = None
 
     @property
     def task(self) -> str:
@@ -75,6 +77,7 @@ class ChainRollouts:
     def advance(self, state: ChainState, obs: dict, success: bool, steps: int) -> list[Call] | None:
         """Success moves to the next task (or ends the chain); a spent budget ends the chain."""
         state.steps_in_task += steps
+        state.final_robot_obs = np.asarray(obs["robot_obs"], dtype=float).tolist()
         if success:
             state.task_log.append((state.task, True, state.steps_in_task))
             state.successes += 1
@@ -137,7 +140,7 @@ def summarize(slots: list[ChainState], env_steps: int, wall_s: float, restarts: 
     metrics["eval/worker_restarts"] = restarts
     details = [
         {"chain": s.chain.index, "initial_state": s.chain.initial_state, "tasks": list(s.chain.tasks),
-         "successes": s.successes, "log": s.task_log}
+         "successes": s.successes, "log": s.task_log, "final_robot_obs": s.final_robot_obs}
         for s in slots
     ]
     return {"metrics": metrics, "chains": details}

@@ -5,9 +5,10 @@ A protocol describes its jobs through `Rollouts` (how a job starts on a worker, 
 policy is told, what happens after each executed chunk); the scheduler owns everything else:
 which worker runs which job, one batched `act_fn` call per round, one `run_chunk` round trip
 per worker per round, re-queueing the job of a worker that crashed (the pool replaces the
-worker), and progress lines. A job's sampler noise comes from its own seeded generator, so
-results do not depend on which worker ran a job or on what else was in the inference batch
-(up to float reduction order in batched matmuls).
+worker), and progress lines. A job's sampler noise comes from its own seeded generator, and
+the policy runner acts on each row alone with a fixed thread count (`eval.inference_threads`,
+`eval.batched_inference: false`), so results do not depend on which worker ran a job, on how
+many workers there are, or on what else was in the round.
 """
 
 from __future__ import annotations

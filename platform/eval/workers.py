@@ -90,6 +90,12 @@ class ChainWorker:
         """Liveness check."""
         return True
 
+    def torch_threads(self) -> int:
+        """The intra-op thread count torch has (or would have, once imported) in this worker."""
+        import torch
+
+        return torch.get_num_threads()
+
 
 def _policy_obs(obs: dict) -> dict:
     """The observation keys the policy sees."""
@@ -104,7 +110,9 @@ class WorkerPool:
     """
 
     def __init__(self, make: Callable[[], Any], n: int, use_ray: bool, worker_cpus: float = 0.0,
-                 max_restarts: int = 3, worker_cls: type = ChainWorker) -> None:
+                 max_restarts: int = 3, worker_cls: type = ChainWorker, worker_threads: int = 1) -> None:
+        """`worker_threads`: the torch/OpenMP threads of each actor, whatever Ray reserves
+        (Ray sets OMP_NUM_THREADS from `worker_cpus`, so results would depend on it)."""
         self.use_ray = use_ray
         self.worker_cls = worker_cls
         self.restarts_left = max_restarts
@@ -112,7 +120,10 @@ class WorkerPool:
         if use_ray:
             import ray
 
-            self._actor_cls = ray.remote(num_cpus=worker_cpus, max_restarts=0)(worker_cls)
+            threads = str(int(worker_threads))  # merged into the job's env_vars by Ray
+            env = {"env_vars": {"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}}
+            self._actor_cls = ray.remote(num_cpus=worker_cpus, max_restarts=0,
+                                         runtime_env=env)(worker_cls)
         self._make = make
         self.workers = [self._new() for _ in range(n)]
 

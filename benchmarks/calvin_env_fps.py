@@ -1,7 +1,8 @@
-"""Official calvin_env speed through our adapter: env steps/s with both cameras rendered every
-step (what the eval workers do now), against the same stepping without rendering and with one
-render per 10-step chunk (MDT's execute_steps). Needs calvin_env (README, Official CALVIN).
-Run from the repo root: python -m benchmarks.calvin_env_fps [--steps N] [--egl]"""
+"""Official calvin_env speed through our adapter: env steps/s the way evaluation steps it
+(both cameras rendered once per executed 10-step chunk, on its last step: the only frame the
+policy sees, platform/eval/workers.py `ChainWorker.run_chunk`), against rendering every step
+(what the eval workers did before) and no rendering at all. Needs calvin_env (README,
+Official CALVIN). Run from the repo root: python -m benchmarks.calvin_env_fps [--steps N] [--egl]"""
 
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ def steps_per_s(env: CalvinEnvAdapter, n: int, render_every: int) -> float:
 
 
 def main() -> None:
-    """Print steps/s of the three modes and their ratios to rendering every step."""
+    """Print steps/s of the three modes and their ratios to evaluation's own mode."""
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--egl", action="store_true", help="EGL renderer instead of TinyRenderer")
@@ -35,11 +36,11 @@ def main() -> None:
     t = time.perf_counter()
     env = CalvinEnvAdapter(CalvinEnvConfig(use_egl=args.egl))
     print(f"build: {time.perf_counter() - t:.2f} s (use_egl={args.egl})")
-    base = steps_per_s(env, args.steps, 1)
-    print(f"render every step (eval now): {base:7.1f} steps/s")
-    for label, every in (("render every 10th step     ", 10), ("no rendering               ", 0)):
+    base = steps_per_s(env, args.steps, 10)
+    print(f"render the last step of each 10-step chunk (evaluation): {base:7.1f} steps/s")
+    for label, every in (("render every step (evaluation before)", 1), ("no rendering", 0)):
         r = steps_per_s(env, args.steps, every)
-        print(f"{label}: {r:7.1f} steps/s  ratio {r / base:5.1f}x")
+        print(f"{label:<55}: {r:7.1f} steps/s  ratio {r / base:5.2f}x")
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ services:
     restart: unless-stopped
     environment:
       POSTGRES_USER: ${POSTGRES_USER:-mlflow}
-      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-change-me}
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in docker/.env (see docker/.env.example)}
       POSTGRES_DB: ${POSTGRES_DB:-mlflow}
     volumes:
       - pgdata:/var/lib/postgresql/data
@@ -40,7 +40,7 @@ services:
     command: ["mlflow"]
     environment:
       POSTGRES_USER: ${POSTGRES_USER:-mlflow}
-      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-change-me}
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in docker/.env (see docker/.env.example)}
       POSTGRES_DB: ${POSTGRES_DB:-mlflow}
       MLFLOW_WORKERS: "2"
       MLFLOW_ALLOWED_HOSTS: ${MLFLOW_ALLOWED_HOSTS:-mlflow,mlflow:5000,localhost,localhost:5000,127.0.0.1,127.0.0.1:5000}

@@ -18,14 +18,15 @@ from platform.paths import PROJECT_ROOT
 LAYERS: dict[str, int] = {
     "models": 0,
     "platform": 1,  # the stdlib shim (platform/__init__.py)
-    "platform.paths": 1, "platform.files": 1,
+    "platform.paths": 1, "platform.files": 1, "platform.locks": 1,
     "platform.config": 2,
     "platform.calvin": 3, "platform.cluster": 3,
     "platform.data": 4, "platform.envs": 4,
     "platform.eval": 5,
     "platform.benchmarks": 6,
     "platform.checkpoint": 7, "platform.module": 7, "platform.tracking": 7, "platform.cli": 7,
-    "platform.train": 8, "platform.evaluate": 8, "platform.collect": 8,
+    "platform.tracking_buffer": 7,
+    "platform.train": 8, "platform.evaluate": 8, "platform.collect": 8, "platform.replay": 8,
     "platform.sweep": 9,
     "platform.pipeline": 10,
 }

@@ -314,8 +314,7 @@ def test_incomplete_or_foreign_cache_is_rebuilt_not_used(split, raw_ds, tmp_path
 
 
 def _fingerprint(d: CalvinDataset) -> dict:
-    first, last = d.frame_path(int(d.frame_ids[0])).name, d.frame_path(int(d.frame_ids[-1])).name
-    return cache_mod.make_fingerprint(d.frame_ids, d.segments, first, last)
+    return d.cache_fingerprint()
 
 
 # ---- batches ---------------------------------------------------------------------------------

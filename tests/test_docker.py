@@ -1,5 +1,6 @@
 """The Docker deployment files: compose structure always; `docker compose config` where available."""
 
+import os
 import re
 import shutil
 import subprocess
@@ -62,9 +63,24 @@ def test_docker_compose_config_validates():
     cli = _compose_cli()
     if cli is None:
         pytest.skip("neither `docker compose` nor `docker-compose` is installed")
+    env = {**os.environ, "POSTGRES_PASSWORD": "s3cret-for-the-test"}
     out = subprocess.run(cli + ["-f", str(DOCKER / "compose.yaml"), "config"], capture_output=True,
-                         text=True, cwd=PROJECT_ROOT, timeout=120)
+                         text=True, cwd=PROJECT_ROOT, timeout=120, env=env)
     assert out.returncode == 0, out.stderr
     resolved = yaml.safe_load(out.stdout)
+    assert resolved["services"]["postgres"]["environment"]["POSTGRES_PASSWORD"] == "s3cret-for-the-test"
     assert resolved["services"]["mlflow"]["ports"]
     assert "127.0.0.1" in str(resolved["services"]["mlflow"]["ports"][0])
+
+
+def test_compose_has_no_fallback_password_and_refuses_to_start_without_one():
+    compose = (DOCKER / "compose.yaml").read_text()
+    assert "change-me" not in compose and "change-me" not in (DOCKER / ".env.example").read_text()
+    assert compose.count("${POSTGRES_PASSWORD:?") == 2  # postgres and mlflow
+    cli = _compose_cli()
+    if cli is None:
+        pytest.skip("neither `docker compose` nor `docker-compose` is installed")
+    env = {k: v for k, v in os.environ.items() if k != "POSTGRES_PASSWORD"}
+    out = subprocess.run(cli + ["-f", str(DOCKER / "compose.yaml"), "config"], capture_output=True,
+                         text=True, cwd=PROJECT_ROOT, timeout=120, env=env)
+    assert out.returncode != 0 and "set POSTGRES_PASSWORD" in out.stderr

@@ -137,14 +137,16 @@ def test_two_percent_split_labels_one_demo_per_task(libero_dir: Path) -> None:
 
 
 def test_label_fraction_is_a_config_value() -> None:
-    assert sparse_label_split(50, 0.02, 0, 0).sum() == 1
-    assert sparse_label_split(50, 0.10, 0, 0).sum() == 5  # the pretraining study
-    assert sparse_label_split(5, 0.10, 0, 0).sum() == 1  # at least one when fraction > 0
-    assert sparse_label_split(50, 0.0, 0, 0).sum() == 0
-    assert sparse_label_split(50, 1.0, 0, 0).all()
-    a, b = sparse_label_split(50, 0.1, 0, 3), sparse_label_split(50, 0.1, 1, 3)
+    task = "pick_up_the_ketchup_and_place_it_in_the_basket"
+    assert sparse_label_split(50, 0.02, 0, task).sum() == 1
+    assert sparse_label_split(50, 0.10, 0, task).sum() == 5  # the pretraining study
+    assert sparse_label_split(5, 0.10, 0, task).sum() == 1  # at least one when fraction > 0
+    assert sparse_label_split(50, 0.0, 0, task).sum() == 0
+    assert sparse_label_split(50, 1.0, 0, task).all()
+    a, b = sparse_label_split(50, 0.1, 0, task), sparse_label_split(50, 0.1, 1, task)
     assert not np.array_equal(a, b)  # the split seed picks different demos
-    np.testing.assert_array_equal(a, sparse_label_split(50, 0.1, 0, 3))
+    np.testing.assert_array_equal(a, sparse_label_split(50, 0.1, 0, task))
+    assert not np.array_equal(a, sparse_label_split(50, 0.1, 0, "another_task"))  # keyed by name
 
 
 def test_num_demos_keeps_the_first_demos(libero_dir: Path) -> None:

@@ -1,0 +1,357 @@
+"""Bad input is named, never trained on: every malformed input of issue 16 (items 5 and 6) as
+a real file in the real format, each giving its family's error (dataset, checkpoint, config)
+with a message naming the file and the key; config values that corrupt training; the cache
+fingerprint seeing an edited frame; the restricted pickle; the checks before evaluation."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from platform.benchmarks import check_eval, finalize
+from platform.checkpoint import (
+    CheckpointError,
+    checkpoint_layers,
+    load_policy,
+    remove_stale_temp_dirs,
+    write_checkpoint,
+)
+from platform.config import ConfigError, dump_yaml, load_config
+from platform.config.calvin import CalvinDataConfig
+from platform.data.calvin import CalvinDataset
+from platform.data.errors import DatasetError, load_pickled_npy
+from platform.data.windows import check_language
+from platform.paths import PROJECT_ROOT
+from tests.fixtures.calvin_official import write_official_calvin_split
+
+SMALL = dict(image_size=24, gripper_size=12, tactile_size=(8, 6))
+FRAME = 358490  # a frame of the fixture's first segment
+
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory) -> Path:
+    return write_official_calvin_split(tmp_path_factory.mktemp("calvin"), validation=False, **SMALL)["root"]
+
+
+def copy(split: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "copy"
+    shutil.copytree(split, dst, ignore=shutil.ignore_patterns(".cache_*"))
+    return dst
+
+
+def frame(root: Path, fid: int = FRAME) -> Path:
+    return root / "training" / f"episode_{fid:07d}.npz"
+
+
+def rewrite(path: Path, **changes) -> None:
+    with np.load(path) as f:
+        data = {k: f[k] for k in f.files}
+    data.update(changes)
+    np.savez(path, **data)
+
+
+def corrupt_member(path: Path, member: str) -> None:
+    """Flip bytes inside one stored member's array data (its CRC no longer matches)."""
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo(member)
+    raw = bytearray(path.read_bytes())
+    name_len, extra_len = int.from_bytes(raw[info.header_offset + 26:info.header_offset + 28], "little"), \
+        int.from_bytes(raw[info.header_offset + 28:info.header_offset + 30], "little")
+    data = info.header_offset + 30 + name_len + extra_len
+    for i in range(info.compress_size - 8, info.compress_size):  # the last array bytes
+        raw[data + i] ^= 0xFF
+    path.write_bytes(bytes(raw))
+
+
+def open_split(root: Path, use_cache: bool = True, **kw) -> CalvinDataset:
+    return CalvinDataset(CalvinDataConfig(path=str(root), use_cache=use_cache, **kw))
+
+
+def read_all(root: Path) -> None:
+    """Read every window of the naive (npz per frame) path."""
+    ds = open_split(root, use_cache=False)
+    ds.sample_batch(ds.vis_start(np.arange(ds.len_vis)), np.random.default_rng(0))
+
+
+# ---- the table: (name, damage(root) -> None, action(root), error type, what the message names)
+def _npz_truncated(root):
+    f = frame(root)
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
+
+def _stats_nan(root):
+    p = root / "training" / "statistics.yaml"
+    p.write_text(p.read_text().replace("- 0.1\n", "- .nan\n", 1))
+
+
+def _lang_no_annotations(root):
+    np.save(root / "training" / "lang_annotations" / "auto_lang_ann.npy",
+            {"language": {"ann": [], "task": [], "emb": np.zeros((0, 1, 384))},
+             "info": {"episodes": [], "indx": []}}, allow_pickle=True)
+
+
+def _lang_evil_pickle(root):
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("echo pwned",))
+
+    with open(root / "training" / "lang_annotations" / "auto_lang_ann.npy", "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": "|O", "fortran_order": False, "shape": ()})
+        pickle.dump(Evil(), f, protocol=3)
+
+
+CALVIN_CASES = [
+    ("npz truncated", _npz_truncated, open_split, [f"episode_{FRAME:07d}.npz", "not a readable npz", "rel_actions"]),
+    ("npz zero bytes", lambda r: frame(r).write_bytes(b""), open_split,
+     [f"episode_{FRAME:07d}.npz", "not a readable npz", "rel_actions"]),
+    ("npz member corrupted", lambda r: corrupt_member(frame(r), "rel_actions.npy"), open_split,
+     [f"episode_{FRAME:07d}.npz", "'rel_actions'", "corrupted"]),
+    ("ep_start_end_ids zero bytes", lambda r: (r / "training" / "ep_start_end_ids.npy").write_bytes(b""),
+     open_split, ["ep_start_end_ids.npy", "[start, end]"]),
+    ("auto_lang_ann zero bytes",
+     lambda r: (r / "training" / "lang_annotations" / "auto_lang_ann.npy").write_bytes(b""),
+     open_split, ["auto_lang_ann.npy", "language.ann"]),
+    ("auto_lang_ann runs code", _lang_evil_pickle, open_split, ["auto_lang_ann.npy", "posix.system"]),
+    ("scene_info zero bytes", lambda r: (r / "training" / "scene_info.npy").write_bytes(b""),
+     open_split, ["scene_info.npy", "{scene: [first, last]}"]),
+    ("image shape differs (no cache)",
+     lambda r: rewrite(frame(r), rgb_static=np.zeros((20, 24, 3), np.uint8)), read_all,
+     [f"episode_{FRAME:07d}.npz", "'rgb_static'", "(20, 24, 3)"]),
+    ("image shape differs (cache)",
+     lambda r: rewrite(frame(r), rgb_static=np.zeros((20, 24, 3), np.uint8)), open_split,
+     [f"episode_{FRAME:07d}.npz", "'rgb_static'", "(20, 24, 3)"]),
+    ("NaN actions (cache)", lambda r: rewrite(frame(r), rel_actions=np.full(7, np.nan)), open_split,
+     [f"episode_{FRAME:07d}.npz", "'rel_actions'", "non-finite"]),
+    ("inf proprio (no cache)", lambda r: rewrite(frame(r), robot_obs=np.full(15, np.inf)), read_all,
+     [f"episode_{FRAME:07d}.npz", "'robot_obs'", "non-finite"]),
+    ("NaN statistics", _stats_nan, open_split, ["statistics.yaml", "'robot_obs.std'"]),
+    ("no language annotations", _lang_no_annotations,
+     lambda r: check_language(open_split(r), batch_lang=2),
+     ["auto_lang_ann.npy", "'language.ann'", "train.batch_lang=2"]),
+]
+
+
+@pytest.mark.parametrize("name,damage,action,names", CALVIN_CASES, ids=[c[0] for c in CALVIN_CASES])
+def test_each_malformed_calvin_file_is_a_dataset_error_naming_file_and_key(split, tmp_path, name, damage,
+                                                                          action, names):
+    root = copy(split, tmp_path)
+    damage(root)
+    with pytest.raises(DatasetError) as err:
+        action(root)
+    for text in names:
+        assert text in str(err.value), (name, str(err.value))
+
+
+def test_language_dropped_on_purpose_is_a_warning_naming_the_file(split, tmp_path):
+    root = copy(split, tmp_path)
+    _lang_no_annotations(root)
+    with pytest.warns(UserWarning, match=r"auto_lang_ann\.npy.*train\.batch_lang=0"):
+        check_language(open_split(root), batch_lang=0)
+
+
+def test_a_libero_task_whose_labelled_demo_is_too_short_names_file_and_demo(tmp_path):
+    from platform.config.libero import LiberoDataConfig
+    from platform.data.libero import LiberoDataset
+    from tests.test_libero_data import write_official_file
+
+    write_official_file(tmp_path / "soup_demo.hdf5", "alphabet_soup", 1, lengths=[6])
+    write_official_file(tmp_path / "cheese_demo.hdf5", "cream_cheese", 2, lengths=[20, 20])
+    ds = LiberoDataset(LiberoDataConfig(path=str(tmp_path), action_chunk=10, lang_fraction=0.02))
+    with pytest.raises(DatasetError) as err:
+        check_language(ds, batch_lang=4)
+    for text in ("soup_demo.hdf5", "data/demo_0", "task 'soup'", "action_chunk=10"):
+        assert text in str(err.value)
+
+
+def test_libero_label_split_is_keyed_by_the_task_name_not_the_file_order(tmp_path):
+    from platform.config.libero import LiberoDataConfig
+    from platform.data.libero import LiberoDataset
+    from tests.test_libero_data import write_official_file
+
+    write_official_file(tmp_path / "soup_demo.hdf5", "alphabet_soup", 20, lengths=[12] * 20)
+    cfg = LiberoDataConfig(path=str(tmp_path), action_chunk=4, lang_fraction=0.1, use_cache=False)
+    before = LiberoDataset(cfg)
+    labelled = [n for n, lab in zip(before.demo_name, before.demo_labelled, strict=True) if lab]
+    write_official_file(tmp_path / "aaa_first_demo.hdf5", "butter", 20, lengths=[12] * 20)  # sorts first
+    after = LiberoDataset(cfg)
+    assert after.files[0].name == "aaa_first_demo.hdf5"
+    assert [n for n, lab in zip(after.demo_name, after.demo_labelled, strict=True)
+            if lab and n.startswith("soup")] == labelled
+
+
+# ---- checkpoints ---------------------------------------------------------------------------
+def _small_cfg(*extra: str):
+    return finalize(load_config("configs/playtable_smoke.yaml", [
+        "model.image_size_static=32", "model.image_size_gripper=32", "model.mgf.image_size=32",
+        "model.mgf.patch_size=8", *extra]))
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory) -> Path:
+    from models.registry import build_policy
+
+    cfg = _small_cfg()
+    torch.manual_seed(0)
+    state = build_policy(cfg.policy, cfg.model).state_dict()
+    root = tmp_path_factory.mktemp("ckpt") / "checkpoints"
+    return write_checkpoint(root, 5, {"ema": state, "weights": state, "policy": "mdt"}, dump_yaml(cfg), {})
+
+
+def _other_policy_state(policy: str) -> dict:
+    from models.registry import build_policy
+
+    cfg = _small_cfg(f"policy={policy}")
+    return build_policy(cfg.policy, cfg.model).state_dict()
+
+
+def _copy_ckpt(ckpt: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / ckpt.name
+    shutil.copytree(ckpt, dst)
+    return dst
+
+
+def test_truncated_policy_pt_is_a_checkpoint_error_naming_the_file(ckpt, tmp_path):
+    c = _copy_ckpt(ckpt, tmp_path)
+    (c / "policy.pt").write_bytes((c / "policy.pt").read_bytes()[:5000])
+    with pytest.raises(CheckpointError, match=r"policy\.pt: not a readable checkpoint"):
+        load_policy(c)
+
+
+@pytest.mark.parametrize("with_name", [True, False], ids=["named", "legacy"])
+def test_weights_of_another_policy_say_so(ckpt, tmp_path, with_name):
+    c = _copy_ckpt(ckpt, tmp_path)
+    other = _other_policy_state("mt_act")
+    torch.save({"ema": other, "weights": other, **({"policy": "mt_act"} if with_name else {})}, c / "policy.pt")
+    with pytest.raises(CheckpointError) as err:
+        load_policy(c)
+    msg = str(err.value)
+    assert "policy.pt" in msg and "config.yaml" in msg
+    if with_name:
+        assert "key 'policy'" in msg and "'mt_act'" in msg and "'mdt'" in msg
+    else:
+        assert "weights of another policy or architecture" in msg and "missing keys" in msg
+
+
+def test_changing_policy_of_a_checkpoint_names_policy_not_an_unrelated_key(ckpt):
+    with pytest.raises(ConfigError) as err:
+        checkpoint_layers(ckpt, ["policy=mt_act"])
+    msg = str(err.value)
+    assert msg.startswith("--set policy=mt_act") and "config.yaml" in msg and "'mdt'" in msg
+    assert "model." not in msg
+    checkpoint_layers(ckpt, ["policy=mdt", "eval.num_chains=2"])  # the same policy is fine
+
+
+def test_stale_temp_dirs_of_killed_writes_go_and_step_dirs_get_the_umask(ckpt, tmp_path):
+    root = tmp_path / "checkpoints"
+    shutil.copytree(ckpt.parent, root)
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = root / f".tmp_step_0000010_{dead.pid}_0123abcd"  # a write whose process is gone
+    (stale / "sub").mkdir(parents=True)
+    (stale / "policy.pt").write_bytes(b"x" * 1000)
+    legacy = root / ".tmp_step_0000005_k2j3h4g5"  # the old mkdtemp name: always from a finished run
+    legacy.mkdir()
+    live = root / f".tmp_step_0000011_{os.getppid()}_0123abcd"  # a live process's write
+    live.mkdir()
+    state = torch.load(ckpt / "policy.pt", weights_only=True)
+    final = write_checkpoint(root, 6, state, (ckpt / "config.yaml").read_text(), {})
+    assert not stale.exists() and not legacy.exists() and live.exists()
+    umask = os.umask(0)
+    os.umask(umask)
+    assert final.stat().st_mode & 0o777 == 0o777 & ~umask
+    assert remove_stale_temp_dirs(root) == []
+
+
+# ---- config values -------------------------------------------------------------------------
+@pytest.mark.parametrize("item,key", [
+    ("train.grad_clip=-1", "train.grad_clip"), ("train.weight_decay=-5", "train.weight_decay"),
+    ("train.grad_clip=.nan", "train.grad_clip"), ("train.final_lr_factor=2", "train.final_lr_factor"),
+    ("train.ema_power=0", "train.ema_power"), ("train.num_threads=-2", "train.num_threads"),
+    ("eval.worker_threads=0", "eval.worker_threads"), ("eval.worker_cpus=-1", "eval.worker_cpus"),
+    ("tracking.connect_timeout_s=0", "tracking.connect_timeout_s"),
+])
+def test_values_that_corrupt_training_are_refused_naming_the_key(item, key):
+    with pytest.raises(ConfigError) as err:
+        load_config("configs/playtable_smoke.yaml", [item])
+    assert f"--set {item.split('=')[0]}" in str(err.value) and f"'{key}'" in str(err.value)
+
+
+def test_exponent_floats_are_numbers_on_the_command_line_and_in_files(tmp_path):
+    assert load_config(None, ["train.lr=1e-4"]).train.lr == pytest.approx(1e-4)
+    assert load_config(None, ["train.weight_decay=5E-3"]).train.weight_decay == pytest.approx(5e-3)
+    path = tmp_path / "c.yaml"
+    path.write_text("train:\n  lr: 3e-4\n  grad_clip: 1e0\n")
+    cfg = load_config(path)
+    assert cfg.train.lr == pytest.approx(3e-4) and cfg.train.grad_clip == 1.0
+    assert load_config(None, ["name=run1e5"]).name == "run1e5"  # not a number: stays text
+
+
+def test_an_empty_config_file_is_refused(tmp_path):
+    for text in ("", "# only a comment\n"):
+        path = tmp_path / "empty.yaml"
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=r"empty\.yaml: the file is empty"):
+            load_config(path)
+
+
+# ---- the cache fingerprint -------------------------------------------------------------------
+def test_an_edited_frame_invalidates_the_cache_and_nan_in_it_is_named(split, tmp_path):
+    root = copy(split, tmp_path)
+    ds = open_split(root)
+    assert ds.sample(FRAME, np.random.default_rng(0))["actions"][0, 0] != 0.5
+    time.sleep(0.01)  # a new mtime even on coarse clocks
+    rewrite(frame(root), rel_actions=np.full(7, 0.5))
+    again = open_split(root)  # same names, same counts: the old fingerprint matched this
+    assert again.sample(FRAME, np.random.default_rng(0))["actions"][0, 0] == 0.5
+    rewrite(frame(root), rel_actions=np.r_[np.zeros(6), np.nan])
+    with pytest.raises(DatasetError, match=rf"episode_{FRAME:07d}\.npz: key 'rel_actions'.*non-finite"):
+        open_split(root)
+
+
+def test_pickles_load_only_from_calvins_pickled_files(tmp_path):
+    np.save(tmp_path / "auto_lang_ann.npy", {"a": np.arange(3), "b": ["x"]}, allow_pickle=True)
+    data = load_pickled_npy(tmp_path / "auto_lang_ann.npy", "a dict")
+    assert list(data["a"]) == [0, 1, 2] and data["b"] == ["x"]
+    np.save(tmp_path / "other.npy", {"a": 1}, allow_pickle=True)
+    with pytest.raises(DatasetError, match=r"other\.npy: refusing to unpickle"):
+        load_pickled_npy(tmp_path / "other.npy", "a dict")
+    allowed = [ln for p in PROJECT_ROOT.joinpath("platform").rglob("*.py")
+               for ln in p.read_text().splitlines() if "load(" in ln and "allow_pickle=True" in ln]
+    assert allowed == [], allowed  # the restricted unpickler is the one way in
+
+
+# ---- checks before evaluation builds anything --------------------------------------------------
+def test_a_missing_clip_path_is_reported_before_any_worker_is_built():
+    from platform.evaluate import run_protocol
+
+    cfg = _small_cfg("model.encoder.goal_encoder=clip")
+    with pytest.raises(ConfigError, match=r"model\.encoder\.clip_vision_path='': empty.*goal_encoder"):
+        run_protocol(object(), cfg, use_ray=False)  # object(): the runner is never built either
+    cfg = _small_cfg("model.encoder.lang_encoder=clip", "model.encoder.clip_text_path=/no/such/dir")
+    with pytest.raises(ConfigError, match=r"clip_text_path='/no/such/dir': no such directory"):
+        check_eval(cfg)
+
+
+def test_a_calvin_env_copy_without_git_is_named_before_hydra_runs(tmp_path, monkeypatch):
+    checkout = tmp_path / "calvin_env"  # the layout of a checkout: conf/ and the package
+    (checkout / "conf").mkdir(parents=True)
+    (checkout / "conf" / "config_data_collection.yaml").write_text("defaults: []\n")
+    (checkout / "calvin_env").mkdir()
+    (checkout / "calvin_env" / "__init__.py").write_text("")
+    monkeypatch.syspath_prepend(str(checkout))
+    monkeypatch.delitem(sys.modules, "calvin_env", raising=False)
+    cfg = _small_cfg("eval.benchmark=calvin_env", f"eval.calvin_env.root={checkout}")
+    with pytest.raises(ConfigError, match=r"not a git checkout \(no \.git"):
+        check_eval(cfg)
+    subprocess.run(["git", "init", "-q", str(checkout)], check=True, timeout=60)
+    check_eval(cfg)  # a real checkout passes

@@ -1,5 +1,5 @@
 # The built-in default: the play table at smoke scale, small enough for 2 CPU cores in minutes.
-# Everything not listed here comes from the dataclass defaults (platform/config.py) and the
+# Everything not listed here comes from the dataclass defaults (platform/config/schema.py) and the
 # `smoke` preset of the policy (models/mdt/config.py).
 name: playtable_smoke
 seed: 0

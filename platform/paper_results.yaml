@@ -3,7 +3,7 @@
 # Success rates are fractions (the .tex prints CALVIN rates as percent in one table and as
 # fractions in another; both are stored as fractions here). LIBERO rates stay in percent, as
 # printed. `*_std` is the +- the paper prints (std over 3 seeds). The compare and report stages
-# read this file (platform/compare.py); no paper number is typed into code.
+# read this file (platform/pipeline/compare.py); no paper number is typed into code.
 # Printed as in the .tex although inconsistent there (avg_len != sum of the success rates):
 # "tab: CALVIN Long horizon" ABCD Distill-D (3.12 vs 3.16), "tab: MDTV ssl abalations"
 # MDT-V Abl. 1 (3.45 vs 3.58) and MDT-V with CLA only (4.37 vs 4.32).

@@ -80,7 +80,12 @@ def test_sweep_runs_trials_tracks_them_and_resumes(tmp_path, mlflow_uri, ray_loc
     assert {r["params"]["model.mgf.mask_ratio"] for r in results["rows"]} == {0.5, 1.0}
     assert "eval/avg_len" in results["rows"][0]["metrics"]
     table = (sweep_dir / "results.md").read_text().split("Per-task")[0]
-    assert "| mask_ratio=0.5 | 1 |" in table and "| mask_ratio=1 | 1 |" in table
+    # n = seeds x chains, 95 % intervals, and each setting against the reference (the first)
+    assert "| mask_ratio=0.5 | 2 (1 x 2) |" in table and "| mask_ratio=1 | 2 (1 x 2) |" in table
+    assert "reference" in table and "Holm-corrected over 1 comparison" in table
+    rows = {r["label"]: r for r in results["table"]["settings"]}
+    assert rows["mask_ratio=0.5"]["reference"] and rows["mask_ratio=1"]["comparison"]["verdict"]
+    assert all(len(r["units"]["eval/avg_len"]) == 2 for r in results["rows"])
     assert (sweep_dir / "tiny_mask_eval_avg_len.png").stat().st_size > 1000
 
     client = MlflowClient(mlflow_uri)

@@ -23,8 +23,9 @@ from platform.benchmarks.registry import (
     names,
     prepare,
     register,
+    units,
     unregister,
 )
 
 __all__ = ["Benchmark", "Metrics", "register", "unregister", "names", "get", "data_benchmark",
-           "eval_benchmark", "finalize", "metrics", "prepare", "dataset", "with_model_window"]
+           "eval_benchmark", "finalize", "metrics", "prepare", "dataset", "units", "with_model_window"]

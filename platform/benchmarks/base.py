@@ -22,6 +22,7 @@ class Metrics:
     table: tuple[str, ...]  # the columns of a results table, primary first
     mode: str = "max"  # whether higher (max) or lower (min) is better
     per_task: str = "eval/task/"  # prefix of per-task success rates ("" = none)
+    counts: tuple[str, ...] = ()  # metrics whose units are counts, not successes (avg_len)
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,9 @@ class Benchmark:
     check: Callable[[ExperimentConfig], object] | None = None  # run before evaluate builds anything
     metrics: Callable[[ExperimentConfig], Metrics] | None = None
     report: Callable[[dict], list[str]] | None = None  # printed lines of an `evaluate` result
+    # the per-unit values (one per chain or episode) of each metric, from an evaluation's
+    # `details`: what the statistics of every results table resample (platform/stats.py)
+    units: Callable[[list[dict]], dict[str, list[float]]] | None = None
     evaluated_by: str = ""  # the benchmark whose protocol `eval.benchmark: auto` means ("": self)
     # extra typed config sections: {"data.<name>": dataclass, "eval.<name>": dataclass}
     sections: dict[str, type] = field(default_factory=dict)

@@ -14,7 +14,8 @@ from platform.paths import resolve_path
 def chain_metrics(cfg: ExperimentConfig) -> Metrics:
     """avg_len first, then the success rate at each chain position."""
     return Metrics("eval/avg_len",
-                   ("eval/avg_len", *(f"eval/sr_{i}" for i in range(1, cfg.eval.chain_length + 1))))
+                   ("eval/avg_len", *(f"eval/sr_{i}" for i in range(1, cfg.eval.chain_length + 1))),
+                   counts=("eval/avg_len",))
 
 
 def sequence_mode(cfg: ExperimentConfig, default: str) -> str:
@@ -59,6 +60,19 @@ def evaluate_chains(act_fn: ActFn, chunk_shape: tuple[int, int], cfg: Experiment
     finally:
         pool.close()
     return {"metrics": out["metrics"], "details": out["chains"]}
+
+
+def chain_units(details: list[dict]) -> dict[str, list[float]]:
+    """Per chain: its length (avg_len) and whether it reached position i (sr_i); per task
+    attempt: whether it succeeded (eval/task/<task>)."""
+    length = max((len(d["tasks"]) for d in details), default=0)
+    units: dict[str, list[float]] = {"eval/avg_len": [float(d["successes"]) for d in details]}
+    for i in range(1, length + 1):
+        units[f"eval/sr_{i}"] = [float(d["successes"] >= i) for d in details]
+    for d in details:
+        for task, ok, _ in d["log"]:
+            units.setdefault(f"eval/task/{task}", []).append(float(ok))
+    return units
 
 
 def chain_report(result: dict) -> list[str]:

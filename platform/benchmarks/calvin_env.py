@@ -9,6 +9,7 @@ from platform.benchmarks.base import Benchmark
 from platform.benchmarks.calvin_chains import (
     chain_metrics,
     chain_report,
+    chain_units,
     eval_chains,
     evaluate_chains,
     sequence_mode,
@@ -62,4 +63,5 @@ BENCHMARK = Benchmark(
     check=check,
     metrics=chain_metrics,
     report=chain_report,
+    units=chain_units,
 )

@@ -60,6 +60,16 @@ def metrics(cfg: ExperimentConfig) -> Metrics:
     return Metrics("eval/success_rate", ("eval/success_rate",))
 
 
+def units(details: list[dict]) -> dict[str, list[float]]:
+    """Per episode: whether it succeeded, for the suite and for its task (the suite's rate is
+    the mean over tasks, which equals the mean over episodes: every task has the same count)."""
+    out: dict[str, list[float]] = {"eval/success_rate": [float(d["success"]) for d in details]}
+    for d in details:
+        name = d.get("task") or f"task_{d['task_id']:02d}"
+        out.setdefault(f"eval/task/{name}", []).append(float(d["success"]))
+    return out
+
+
 def report(result: dict) -> list[str]:
     """Success rate of the suite, then per task."""
     m = result["metrics"]
@@ -79,4 +89,5 @@ BENCHMARK = Benchmark(
     check=check,
     metrics=metrics,
     report=report,
+    units=units,
 )

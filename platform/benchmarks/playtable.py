@@ -20,6 +20,7 @@ from platform.benchmarks.base import Benchmark, with_model_window
 from platform.benchmarks.calvin_chains import (
     chain_metrics,
     chain_report,
+    chain_units,
     eval_chains,
     evaluate_chains,
     sequence_mode,
@@ -167,4 +168,5 @@ BENCHMARK = Benchmark(
     evaluate=evaluate,
     metrics=chain_metrics,
     report=chain_report,
+    units=chain_units,
 )

@@ -87,6 +87,13 @@ def metrics(cfg: ExperimentConfig) -> Metrics:
     return bench.metrics(cfg) if bench.metrics is not None else Metrics("eval/score", ("eval/score",))
 
 
+def units(cfg: ExperimentConfig, details: list[dict]) -> dict[str, list[float]]:
+    """The per-unit values (one per chain or episode) of every metric of an evaluation of
+    `cfg`: what the statistics of every results table resample (platform/stats.py)."""
+    bench = eval_benchmark(cfg)
+    return bench.units(details) if bench.units is not None else {}
+
+
 def prepare(cfg: ExperimentConfig, parallel: bool = True) -> Path | None:
     """Make sure the dataset `cfg` trains on exists (collect it if the benchmark can)."""
     bench = data_benchmark(cfg)

@@ -143,7 +143,9 @@ def run_episodes(episodes: list[Episode], pool: WorkerPool, act_fn: ActFn,
     """Run every episode on the pool with batched inference; return metrics and details."""
     res = run_rollouts(episodes, pool, act_fn, chunk_shape, execute_steps,
                        EpisodeRollouts(max_steps, seed), progress)
-    details = [{"task_id": st.episode.task_id, "init_index": st.episode.init_index,
+    names = task_names or {}
+    details = [{"task_id": st.episode.task_id, "task": names.get(st.episode.task_id, f"task_{st.episode.task_id:02d}"),
+                "init_index": st.episode.init_index,
                 "rollout": st.episode.rollout, "success": st.success, "steps": st.steps,
                 "instruction": st.instruction, "final_robot_obs": st.final_robot_obs}
                for st in res.states]
@@ -159,7 +161,7 @@ def summarize(details: list[dict], env_steps: int, wall_s: float, restarts: int,
     metrics: dict = {}
     rates = []
     for t in sorted(per_task):
-        name = (task_names or {}).get(t, f"task_{t:02d}")
+        name = (task_names or {}).get(t) or f"task_{t:02d}"
         rate = float(np.mean(per_task[t]))
         rates.append(rate)
         metrics[f"eval/task/{name}"] = rate

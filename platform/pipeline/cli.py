@@ -15,7 +15,23 @@ from pathlib import Path
 from platform.cli import add_cluster_args
 from platform.config import ConfigError
 from platform.pipeline.runner import PipelineRunner, default_out_dir
-from platform.pipeline.spec import load_pipeline
+from platform.pipeline.spec import StageResult, load_pipeline
+
+
+def publish_scorecard(runner: PipelineRunner, dest: str) -> None:
+    """Publish the pipeline's scorecard stage (its table) with the sum of the stages' wall times."""
+    import json
+
+    from platform.pipeline.scorecard import format_card
+    from platform.publish import command_line, publish
+
+    cards = [s for s in runner.spec.stages if s.kind == "scorecard"]
+    if not cards:
+        raise ConfigError(f"{runner.spec.source}: --publish needs a scorecard stage")
+    card = json.loads(Path(runner.recorded(cards[0].name).outputs["result"]).read_text())
+    wall = sum((runner.recorded(s.name) or StageResult("", {})).wall_s for s in runner.spec.stages)
+    title = cards[0].params.get("title") or f"Scorecard of {runner.spec.name}"
+    publish(dest, title, format_card(card), command_line(), wall)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", help="pipeline directory (default runs/pipelines/<name>)")
     add_cluster_args(parser, "training tasks and evaluation actors")
     parser.add_argument("--dry-run", action="store_true", help="print the stages and exit")
+    parser.add_argument("--publish", metavar="FILE", help="after a successful run, write its scorecard "
+                        "(with the command, commit, date and the stages' wall time) to FILE")
     args = parser.parse_args(argv)
     try:
         spec = load_pipeline(args.pipeline)
@@ -51,7 +69,10 @@ def main(argv: list[str] | None = None) -> int:
                 deps = ", ".join(stage.depends_on()) or "-"
                 print(f"  {stage.name:<16} {stage.kind:<9} needs {deps:<30} {state} ({fp})")
             return 0
-        return runner.run(only=args.only, force=tuple(args.force))
+        rc = runner.run(only=args.only, force=tuple(args.force))
+        if rc == 0 and args.publish:
+            publish_scorecard(runner, args.publish)
+        return rc
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

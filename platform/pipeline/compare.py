@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from platform.config import ConfigError, read_yaml, suggest
+from platform.stats import compare as compare_units
+from platform.stats import estimate, mean_std
 
 PAPER_FILE = Path(__file__).resolve().parent.parent / "paper_results.yaml"
 
@@ -63,22 +65,23 @@ def paper_column(metric: str) -> str:
 # Noise bands
 
 
-def mean_std(values: list[float]) -> tuple[float, float]:
-    """Mean and sample std (0 for one value)."""
-    n = len(values)
-    mean = sum(values) / n
-    if n < 2:
-        return mean, 0.0
-    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+def _std(values: list[float]) -> float:
+    """Sample std, 0 for a single value (one seed shows no spread to compare with)."""
+    std = mean_std(values)[1]
+    return 0.0 if math.isnan(std) else std
 
 
 def judge(current: list[float], nights: list[list[float]], mode: str = "max", k: float = 2.0,
-          min_band: float = 0.0) -> dict[str, Any]:
-    """Whether `current` (one value per seed) regressed against earlier `nights`."""
+          min_band: float = 0.0, units: list[list[float]] | None = None) -> dict[str, Any]:
+    """Whether `current` (one value per seed) regressed against earlier `nights`; `units` (per
+    seed, the per-chain values) gives tonight's mean its 95 % interval (platform/stats.py)."""
     if not current:
         raise ValueError("judge: no current values")
-    cur_mean, cur_std = mean_std(current)
+    cur_mean, cur_std = mean_std(current)[0], _std(current)
+    est = estimate(units, rate=False) if units and any(len(u) for u in units) else \
+        estimate([[v] for v in current], rate=False)
     out: dict[str, Any] = {"current_mean": cur_mean, "current_std": cur_std, "n": len(current),
+                           "current_lo": est.lo, "current_hi": est.hi, "current_method": est.method,
                            "nights": len(nights), "reference": None, "band": None,
                            "sigma": None, "regression": False, "status": "no history"}
     nights = [n for n in nights if n]
@@ -87,7 +90,7 @@ def judge(current: list[float], nights: list[list[float]], mode: str = "max", k:
     means = [mean_std(n)[0] for n in nights]
     reference = sum(means) / len(means)
     groups = [g for g in nights + [current] if len(g) > 1]
-    variances = [mean_std(g)[1] ** 2 for g in groups]
+    variances = [_std(g) ** 2 for g in groups]
     sigma = math.sqrt(sum(variances) / len(variances)) if variances else 0.0
     band = max(k * sigma, min_band)
     drop = reference - cur_mean if mode == "max" else cur_mean - reference
@@ -124,9 +127,11 @@ def nights_of(runs: list, metric: str) -> dict[str, dict]:
 
 
 def compare_stages(tracker, pipeline: str, run_id: str, stages: list[str], spec, params: dict,
-                   default_metrics: dict[str, str]) -> dict:
+                   default_metrics: dict[str, str], units: dict[str, list[dict]] | None = None) -> dict:
     """Compare this pipeline run's stages against earlier nights and the paper; the metrics are
-    the stage's `metrics` ({name: max|min}), else `default_metrics` (the benchmark's primary)."""
+    the stage's `metrics` ({name: max|min}), else `default_metrics` (the benchmark's primary).
+    `units` (stage -> per-seed unit dicts) gives tonight's values their chain-level intervals."""
+    units = units or {}
     metrics = params.get("metrics") or default_metrics
     history = int(params.get("history", 7))
     k, min_band = float(params.get("k", 2.0)), float(params.get("min_band", 0.0))
@@ -147,7 +152,8 @@ def compare_stages(tracker, pipeline: str, run_id: str, stages: list[str], spec,
             if not current:
                 continue
             earlier = [n for n in nights.values() if not n["reused"]][-history:]
-            verdict = judge(current, [n["values"] for n in earlier], mode, k, min_band)
+            per_seed = [u.get(metric, []) for u in units.get(stage, [])]
+            verdict = judge(current, [n["values"] for n in earlier], mode, k, min_band, per_seed or None)
             row = {"stage": stage, "metric": metric, "mode": mode, **verdict,
                    "config_digest": digest}
             if paper is not None and paper_column(metric) in paper:
@@ -159,7 +165,7 @@ def compare_stages(tracker, pipeline: str, run_id: str, stages: list[str], spec,
             series[f"{stage}|{metric}"] = [
                 {"start": n["start"], "mean": mean_std(n["values"])[0], "n": len(n["values"])}
                 for n in earlier] + [{"start": None, "mean": verdict["current_mean"], "n": len(current)}]
-    effects = [_effect(e, rows, spec, tables) for e in params.get("effects") or []]
+    effects = [_effect(e, rows, spec, tables, units) for e in params.get("effects") or []]
     return {"pipeline": pipeline, "run_id": run_id, "k": k, "min_band": min_band,
             "history": history, "rows": rows, "series": series, "effects": effects}
 
@@ -173,8 +179,10 @@ def _paper_ref(spec, stage_name: str) -> dict | None:
         return None
 
 
-def _effect(effect: dict, rows: list[dict], spec, tables: dict) -> dict:
-    """Does `better` beat `worse` here as it does in the paper? (sign of the difference)."""
+def _effect(effect: dict, rows: list[dict], spec, tables: dict, units: dict[str, list[dict]]) -> dict:
+    """Does `better` beat `worse` here as it does in the paper? Within noise when the 95 %
+    interval of our difference includes 0 (per-chain outcomes when there are units, else the
+    larger of the two seed spreads)."""
     metric = effect.get("metric", "eval/avg_len")
     by = {(r["stage"], r["metric"]): r for r in rows}
     a, b = by.get((effect["better"], metric)), by.get((effect["worse"], metric))
@@ -189,10 +197,17 @@ def _effect(effect: dict, rows: list[dict], spec, tables: dict) -> dict:
         pa, pb = paper_row(ra, tables), paper_row(rb, tables)
         if col in pa and col in pb:
             out["paper"] = pa[col] - pb[col]
-    noise = max(a.get("current_std") or 0.0, b.get("current_std") or 0.0)
+    ua = [u.get(metric, []) for u in units.get(effect["better"], [])]
+    ub = [u.get(metric, []) for u in units.get(effect["worse"], [])]
+    if any(len(x) for x in ua) and any(len(x) for x in ub):
+        c = compare_units(ua, ub)
+        out.update(lo=c.lo, hi=c.hi)
+        within = c.lo <= 0 <= c.hi
+    else:
+        within = abs(ours) <= max(a.get("current_std") or 0.0, b.get("current_std") or 0.0)
     if "paper" not in out:
         out["status"] = "no paper value"
-    elif abs(ours) <= noise:
+    elif within:
         out["status"] = "within noise"
     else:
         out["status"] = "agrees" if (ours > 0) == (out["paper"] > 0) else "disagrees"

@@ -5,21 +5,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import subprocess
 from typing import Any
 
 from platform.config import ExperimentConfig, parse_overrides, to_dict
-from platform.paths import PROJECT_ROOT
-
-
-def code_version() -> str:
-    """The git commit of the checkout (`unknown` outside git)."""
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=PROJECT_ROOT, capture_output=True,
-                             text=True, timeout=10)
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+from platform.publish import code_version  # noqa: F401 - the stages' commit
 
 
 def digest(obj: Any) -> str:

@@ -14,10 +14,10 @@ import html
 import time
 from pathlib import Path
 
+from platform import stats
 from platform.files import atomic_write_text
 from platform.pipeline.compare import (
     load_paper_tables,
-    mean_std,
     paper_column,
     paper_row,
     seed_runs,
@@ -34,23 +34,35 @@ def _fmt(value, digits: int = 3) -> str:
     return str(value)
 
 
-def results_table(tracker, spec, run_id: str, stages: list[str], metrics: list[str]) -> tuple[list, list]:
-    """Header and rows: stage, policy, seeds, `mean ± std` per metric, paper reference."""
+def cell(values_by_seed: list[list[float]], rate: bool) -> str:
+    """`mean [lo, hi]` of one metric (platform/stats.py), or `-` without values."""
+    if not any(len(v) for v in values_by_seed):
+        return "-"
+    return stats.fmt_estimate(stats.estimate(values_by_seed, rate=rate))
+
+
+def results_table(tracker, spec, run_id: str, stages: list[str], metrics: list[str],
+                  units: dict[str, list[dict]] | None = None, counts: tuple[str, ...] = ()) -> tuple[list, list]:
+    """Header and rows: stage, policy, n (seeds x chains), `mean [95 % CI]` per metric from the
+    stage's per-chain outcomes (`units`: stage -> per-seed unit dicts; without them, over the
+    seeds' values), and the paper's reference."""
     tables = load_paper_tables()
-    head = ["stage", "policy", "seeds"] + [m.split("/")[-1] for m in metrics] + ["paper (same columns)", "paper table"]
+    head = (["stage", "policy", "n (seeds x chains)"] + [m.split("/")[-1] for m in metrics]
+            + ["paper (same columns)", "paper table"])
     rows = []
     for stage in stages:
         mine = [r for r in seed_runs(tracker, spec.name, stage) if r.data.tags.get("pipeline_run_id") == run_id]
         label = spec.stage(stage).params.get("label")
+        per_seed = (units or {}).get(stage)
+        n = (f"{len(per_seed)} x {len(per_seed[0].get(metrics[0], []))}" if per_seed
+             else f"{len(mine)} seeds")
         cells = [f"{stage}: {label}" if label else stage,
-                 mine[0].data.tags.get("policy", "-") if mine else "-", str(len(mine))]
+                 mine[0].data.tags.get("policy", "-") if mine else "-", n]
         for metric in metrics:
-            vals = [r.data.metrics[metric] for r in mine if metric in r.data.metrics]
-            if vals:
-                mean, std = mean_std(vals)
-                cells.append(f"{mean:.3f} ± {std:.3f}")
+            if per_seed:
+                cells.append(cell([u.get(metric, []) for u in per_seed], metric not in counts))
             else:
-                cells.append("-")
+                cells.append(cell([[r.data.metrics[metric]] for r in mine if metric in r.data.metrics], False))
         ref = spec.stage(stage).params.get("paper")
         if ref:
             prow = paper_row(ref, tables)
@@ -69,7 +81,8 @@ def regression_table(compare: dict) -> tuple[list, list]:
     head = ["stage", "metric", "tonight", "reference", "band", "nights", "verdict", "paper"]
     rows = []
     for r in compare.get("rows", []):
-        rows.append([r["stage"], r["metric"], f"{r['current_mean']:.3f} ± {r['current_std']:.3f} (n={r['n']})",
+        ci = (f"[{r['current_lo']:.2f}, {r['current_hi']:.2f}]" if r.get("current_lo") is not None else "")
+        rows.append([r["stage"], r["metric"], f"{r['current_mean']:.3f} {ci} (n={r['n']} seeds)",
                      _fmt(r.get("reference")), _fmt(r.get("band")), str(r.get("nights", 0)),
                      r["status"], _fmt(r.get("paper"))])
     return head, rows
@@ -150,7 +163,7 @@ def _md_table(head: list, rows: list) -> str:
 def _html_table(head: list, rows: list, flag_col: int | None = None) -> str:
     out = ["<table>", "<tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
     for row in rows:
-        cls = ' class="bad"' if flag_col is not None and row[flag_col] in ("REGRESSION", "disagrees") else ""
+        cls = ' class="bad"' if flag_col is not None and row[flag_col] in ("REGRESSION", "disagrees", "contradicted") else ""
         out.append(f"<tr{cls}>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>")
     out.append("</table>")
     return "\n".join(out)
@@ -162,10 +175,29 @@ font-size:13px;text-align:left}th{background:#eef}tr.bad td{background:#fdd}
 .ok{color:#060}.alarm{color:#b00}img{max-width:100%;border:1px solid #ddd}"""
 
 
+def scorecard_table(card: dict) -> tuple[list, list]:
+    """Header and rows of the reproduction scorecard."""
+    head = ["claim", "treatment vs control", "paper Δ", "ours Δ [95 % CI]", "n", "p (Holm)", "verdict"]
+    rows = []
+    for r in card.get("rows", []):
+        c = stats.Comparison(**{**r["comparison"], "p_holm": r["p_holm"]})
+        verdict = r["verdict"]
+        if verdict == "not detected" and r["detectable"] == r["detectable"]:  # not nan
+            verdict += f" (detectable: {r['detectable']:.2f})"
+        rows.append([f"{r['text']} ({r['metric'].replace('eval/', '')} {r['direction']})",
+                     f"{r['treatment']} vs {r['control']}",
+                     "-" if r["paper_difference"] is None else f"{r['paper_difference']:+.2f}",
+                     stats.fmt_diff(c, 2), f"{r['treatment_estimate']['units']} / {r['control_estimate']['units']}",
+                     stats.fmt_p(c.p_holm), verdict])
+    return head, rows
+
+
 def write_report(tracker, spec, run_id: str, stages: list[str], compare: dict | None, out_dir: Path,
-                 params: dict, default_metrics: list[str]) -> tuple[Path, Path]:
+                 params: dict, default_metrics: list[str], units: dict[str, list[dict]] | None = None,
+                 counts: tuple[str, ...] = (), scorecard: dict | None = None) -> tuple[Path, Path]:
     """Write `report.html`, `report.md` and their plots into `out_dir`; return both pages. The
-    columns are the stage's `metrics`, else `default_metrics` (the benchmark's table)."""
+    columns are the stage's `metrics`, else `default_metrics` (the benchmark's table); the
+    scorecard, when given, comes first."""
     out_dir.mkdir(parents=True, exist_ok=True)
     metrics = params.get("metrics") or default_metrics
     title = params.get("title") or f"Pipeline {spec.name}"
@@ -173,7 +205,15 @@ def write_report(tracker, spec, run_id: str, stages: list[str], compare: dict | 
     when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(run.info.start_time / 1000))
     code = run.data.tags.get("code_version", "unknown")
     sections: list[tuple[str, str, tuple | None, int | None]] = []
-    sections.append(("Results tonight, beside the paper", "", results_table(tracker, spec, run_id, stages, metrics), None))
+    if scorecard:
+        from platform.pipeline.scorecard import format_card
+
+        note = format_card(scorecard).rsplit("\n\n", 1)[1]
+        sections.append(("Reproduction scorecard", note, scorecard_table(scorecard), 6))
+    sections.append(("Results tonight, beside the paper",
+                     "n = seeds x chains; brackets: 95 % intervals (hierarchical bootstrap over seeds, "
+                     "then chains; Wilson's interval for a rate from one seed).",
+                     results_table(tracker, spec, run_id, stages, metrics, units, counts), None))
     n_reg = 0
     if compare:
         head, rows = regression_table(compare)

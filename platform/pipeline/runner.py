@@ -78,7 +78,7 @@ class PipelineRunner:
             return None
         data = json.loads(path.read_text())
         return StageResult(data["fingerprint"], data["outputs"], data.get("run_id", ""),
-                           data.get("seed_runs", {}))
+                           data.get("seed_runs", {}), data.get("wall_s", 0.0))
 
     def _record(self, name: str, result: StageResult) -> None:
         atomic_write_text(self.stage_dir(name) / STAGE_FILE, json.dumps(
@@ -242,6 +242,7 @@ class PipelineRunner:
             self.tracker.end_run(run_id, "KILLED")
             raise
         result.run_id = run_id
+        result.wall_s = time.time() - t0
         self._record(stage.name, result)
         self.results[stage.name] = result
         self.tracker.log_metrics(run_id, {"stage/wall_s": time.time() - t0})

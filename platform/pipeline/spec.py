@@ -13,12 +13,13 @@ from typing import Any
 from platform.config import ConfigError, read_yaml, suggest
 from platform.paths import resolve_path
 
-KINDS = ("train", "evaluate", "sweep", "compare", "report")
+KINDS = ("train", "evaluate", "sweep", "compare", "scorecard", "report")
 OUTPUTS = {  # what each kind produces; `inputs` may reference `stage.<output>`
-    "train": ("checkpoint", "metrics"),
-    "evaluate": ("metrics",),
+    "train": ("checkpoint", "metrics", "units"),  # units: per seed, per-chain values (stats)
+    "evaluate": ("metrics", "units"),
     "sweep": ("results",),
     "compare": ("result",),
+    "scorecard": ("result", "markdown"),
     "report": ("html", "markdown"),
 }
 STAGE_KEYS = {  # keys a stage of each kind may have, besides name, kind, inputs, after
@@ -26,6 +27,7 @@ STAGE_KEYS = {  # keys a stage of each kind may have, besides name, kind, inputs
     "evaluate": {"set", "paper", "label"},
     "sweep": {"sweep", "base", "set", "seeds"},
     "compare": {"metrics", "history", "k", "min_band", "effects"},
+    "scorecard": {"claims", "title"},
     "report": {"title", "metrics"},
 }
 COMMON_KEYS = {"name", "kind", "inputs", "after", "description"}
@@ -130,6 +132,13 @@ def load_pipeline(path: str | Path) -> PipelineSpec:
             raise ConfigError(f"{where}: a sweep stage needs 'sweep' (sweeps/<x>.yaml)")
         if kind == "evaluate" and "checkpoint" not in inputs:
             raise ConfigError(f"{where}: an evaluate stage needs inputs.checkpoint: <train stage>.checkpoint")
+        if kind == "scorecard":
+            named = {str(r).partition(".")[0] for r in refs(inputs)}
+            for entry in raw.get("claims") or []:
+                for arm in ("treatment", "control"):
+                    if isinstance(entry, dict) and entry.get(arm) not in named:
+                        raise ConfigError(f"{where}: claim {entry.get('claim')!r}: {arm} "
+                                          f"{entry.get(arm)!r} is not one of its inputs {sorted(named)}")
         stages.append(spec)
     return PipelineSpec(name=str(data["name"]), stages=stages, source=source,
                         description=str(data.get("description", "")), seeds=tuple(seeds),
@@ -144,3 +153,4 @@ class StageResult:
     outputs: dict[str, Any]
     run_id: str = ""
     seed_runs: dict[str, str] = field(default_factory=dict)  # seed -> MLflow run id
+    wall_s: float = 0.0  # how long the stage ran (its last run)

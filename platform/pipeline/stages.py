@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import time
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +41,7 @@ def run_train(runner: Any, stage: StageSpec, fp: str, stage_run: str) -> StageRe
     cfgs = runner.train_configs(stage)
     evaluate = bool(stage.params.get("evaluate", True))
     resources = stage.params.get("resources")  # e.g. {num_gpus: 1}: each seed is a Ray task
-    checkpoints, metrics, seed_runs, pending = {}, {}, {}, {}
+    checkpoints, metrics, units, seed_runs, pending = {}, {}, {}, {}, {}
     for seed, cfg in cfgs.items():
         # Keyed by what the seed computes, so an interrupted stage finds its checkpoints
         # again, and a changed config or commit starts a new directory.
@@ -62,11 +63,14 @@ def run_train(runner: Any, stage: StageSpec, fp: str, stage_run: str) -> StageRe
         runner.tracker.end_run(run_id)
         checkpoints[f"seed{seed}"] = result["checkpoint"]
         metrics[f"seed{seed}"] = result.get("metrics", {})
+        units[f"seed{seed}"] = result.get("units", {})
     if pending:
         for seed, result in _train_on_ray(runner, pending, evaluate, resources).items():
             checkpoints[f"seed{seed}"] = result["checkpoint"]
             metrics[f"seed{seed}"] = result.get("metrics", {})
-    return StageResult(fp, {"checkpoint": checkpoints, "metrics": metrics}, seed_runs=seed_runs)
+            units[f"seed{seed}"] = result.get("units", {})
+    return StageResult(fp, {"checkpoint": checkpoints, "metrics": metrics, "units": units},
+                       seed_runs=seed_runs)
 
 
 def _train_on_ray(runner: Any, pending: dict, evaluate: bool, resources: dict) -> dict[int, dict]:
@@ -102,19 +106,21 @@ def run_evaluate(runner: Any, stage: StageSpec, fp: str, stage_run: str) -> Stag
 
     ckpts = runner.input(stage.inputs["checkpoint"])
     ckpts = ckpts if isinstance(ckpts, dict) else {"seed0": ckpts}
-    metrics, seed_runs = {}, {}
+    metrics, units, seed_runs = {}, {}, {}
     for key, ckpt in ckpts.items():
         cfg = benchmarks.finalize(build_config(runner.layers(stage, Path(ckpt) / "config.yaml")))
         seed = int(key.removeprefix("seed"))
         run_id = runner.tracker.start_run(f"{stage.name}-{key}", parent_run_id=stage_run,
                                         tags=runner.seed_tags(stage, seed, cfg))
-        result = {k: v for k, v in evaluate_checkpoint(ckpt, cfg).items() if k != "details"}
+        full = evaluate_checkpoint(ckpt, cfg)
+        result = {k: v for k, v in full.items() if k != "details"}
         runner.tracker.log_metrics(run_id, result, cfg.train.max_steps)
         runner.tracker.end_run(run_id)
         metrics[key], seed_runs[key] = result, run_id
+        units[key] = benchmarks.units(cfg, full["details"])
     path = runner.stage_dir(stage.name) / "metrics.json"
     atomic_write_text(path, json.dumps(metrics, indent=1))
-    return StageResult(fp, {"metrics": metrics}, seed_runs=seed_runs)
+    return StageResult(fp, {"metrics": metrics, "units": units}, seed_runs=seed_runs)
 
 
 def run_sweep_stage(runner: Any, stage: StageSpec, fp: str, stage_run: str) -> StageResult:
@@ -146,8 +152,10 @@ def run_compare(runner: Any, stage: StageSpec, fp: str, stage_run: str) -> Stage
 
     names = [ref.split(".")[0] for ref in refs(stage.inputs)]
     m = stage_metrics(runner, names)
+    units = {name: stage_units(runner, name) for name in names
+             if runner.spec.stage(name).kind in ("train", "evaluate")}
     result = compare_stages(runner.tracker, runner.spec.name, runner.run_id, names, runner.spec, stage.params,
-                            {m.primary: m.mode})
+                            {m.primary: m.mode}, units)
     path = runner.stage_dir(stage.name) / "compare.json"
     atomic_write_text(path, json.dumps(result, indent=1))
     runner.tracker.log_artifact(stage_run, path)
@@ -163,16 +171,52 @@ def run_compare(runner: Any, stage: StageSpec, fp: str, stage_run: str) -> Stage
     return StageResult(fp, {"result": str(path)})
 
 
+def stage_units(runner: Any, name: str) -> list[dict]:
+    """The per-seed unit dicts (seed order) of a train or evaluate stage's evaluations."""
+    by_seed = runner.input(f"{name}.units") or {}
+    return [by_seed[k] for k in sorted(by_seed, key=lambda k: int(k.removeprefix("seed")))]
+
+
+def run_scorecard(runner: Any, stage: StageSpec, fp: str, stage_run: str) -> StageResult:
+    """Each listed claim of the paper tested on the input stages' chains."""
+    from platform.pipeline.fingerprint import code_version
+    from platform.pipeline.scorecard import card_markdown, claims_of, score
+
+    entries = claims_of(stage.params)
+    names = {e[arm] for e in entries for arm in ("treatment", "control")}
+    card = score(entries, {name: stage_units(runner, name) for name in sorted(names)})
+    out = runner.stage_dir(stage.name)
+    title = stage.params.get("title") or f"Reproduction scorecard: {runner.spec.name}"
+    json_path, md_path = out / "scorecard.json", out / "scorecard.md"
+    atomic_write_text(json_path, json.dumps(card, indent=1))
+    atomic_write_text(md_path, card_markdown(card, title, time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                                             runner.code or code_version()))
+    for path in (json_path, md_path):
+        runner.tracker.log_artifact(stage_run, path)
+    runner.tracker.set_tags(stage_run, {f"claim.{r['claim']}": r["verdict"] for r in card["rows"]})
+    runner.tracker.log_metrics(stage_run, {f"claim/{r['claim']}/diff": r["comparison"]["diff"]
+                                           for r in card["rows"]})
+    for r in card["rows"]:
+        print(f"[pipeline] claim {r['claim']}: {r['verdict']} (ours {r['comparison']['diff']:+.3f} "
+              f"[{r['comparison']['lo']:+.3f}, {r['comparison']['hi']:+.3f}])", flush=True)
+    return StageResult(fp, {"result": str(json_path), "markdown": str(md_path)})
+
+
 def run_report(runner: Any, stage: StageSpec, fp: str, stage_run: str) -> StageResult:
     """The HTML and markdown report of the input stages (and the compare stage's verdicts)."""
     from platform.pipeline.report import write_report
 
-    compare_ref = stage.inputs.get("compare")
+    compare_ref, card_ref = stage.inputs.get("compare"), stage.inputs.get("scorecard")
     compare = json.loads(Path(runner.input(compare_ref)).read_text()) if compare_ref else None
-    runs = [r.split(".")[0] for r in refs({k: v for k, v in stage.inputs.items() if k != "compare"})]
+    card = json.loads(Path(runner.input(card_ref)).read_text()) if card_ref else None
+    runs = [r.split(".")[0] for r in refs({k: v for k, v in stage.inputs.items()
+                                          if k not in ("compare", "scorecard")})]
     out = runner.stage_dir(stage.name)
+    m = stage_metrics(runner, runs)
+    units = {name: stage_units(runner, name) for name in runs
+             if runner.spec.stage(name).kind in ("train", "evaluate")}
     html, md = write_report(runner.tracker, runner.spec, runner.run_id, runs, compare, out, stage.params,
-                            list(stage_metrics(runner, runs).table))
+                            list(m.table), units, m.counts, card)
     for path in sorted(out.iterdir()):
         if path.suffix in (".html", ".md", ".png"):
             runner.tracker.log_artifact(stage_run, path)
@@ -193,8 +237,10 @@ def train_seed(cfg: ExperimentConfig, run_dir: Path, evaluate: bool, tracker, ru
     else:
         out = run_experiment(cfg, run_dir, resume=True, evaluate=evaluate,
                              on_metrics=lambda m, s: tracker.log_metrics(run_id, m, s))
+        metrics = out.get("metrics", {})
         result = {"checkpoint": out["checkpoint"],
-                  "metrics": {k: v for k, v in out.get("metrics", {}).items() if k != "details"}}
+                  "metrics": {k: v for k, v in metrics.items() if k != "details"},
+                  "units": benchmarks.units(cfg, metrics["details"]) if "details" in metrics else {}}
         atomic_write_text(done, json.dumps(result, indent=1))
     tracker.log_metrics(run_id, result["metrics"], cfg.train.max_steps)
     log_checkpoint(tracker, run_id, result["checkpoint"])
@@ -221,4 +267,4 @@ def outputs_exist(outputs: dict[str, Any]) -> bool:
 
 
 EXECUTORS = {"train": run_train, "evaluate": run_evaluate, "sweep": run_sweep_stage,
-             "compare": run_compare, "report": run_report}
+             "compare": run_compare, "scorecard": run_scorecard, "report": run_report}

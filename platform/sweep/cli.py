@@ -49,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", help="sweep directory (default runs/sweeps/<name>)")
     parser.add_argument("--seeds", help="comma-separated seeds replacing the file's, e.g. 0,1,2")
     parser.add_argument("--cpu-per-trial", type=float, help="CPUs each trial reserves (default: the file's)")
+    parser.add_argument("--publish", metavar="FILE", help="also write the results table, with the command, "
+                        "commit, date and wall time, to FILE (e.g. results/default_sweep.md)")
     add_cluster_args(parser, "the trials")
     args = parser.parse_args(argv)
     try:
@@ -82,5 +84,10 @@ def main(argv: list[str] | None = None) -> int:
             for key, dist in spec.params.items():
                 print(f"  {key}: {dist}")
         return 0
-    run_sweep(spec, base_layers, args.sweep, sweep_dir, base_cfg, plans)
+    out = run_sweep(spec, base_layers, args.sweep, sweep_dir, base_cfg, plans)
+    if args.publish:
+        from platform.publish import command_line, publish
+
+        publish(args.publish, f"Sweep `{spec.name}` ({spec.description or args.sweep})", out["text"],
+                command_line(), out["wall_s"])
     return 0

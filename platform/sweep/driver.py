@@ -14,19 +14,36 @@ import time
 from pathlib import Path
 
 from platform import benchmarks
-from platform.config import ExperimentConfig, Layer, dump_yaml
+from platform.config import ExperimentConfig, Layer, dump_yaml, flatten, to_dict
+from platform.files import atomic_write_text
 from platform.paths import resolve_path
 from platform.sweep.callback import trial_tracker
-from platform.sweep.results import aggregate, format_table, mlflow_key, plot_table
+from platform.sweep.results import build_table, format_table, plot_table, summary_metrics
 from platform.sweep.search import grid_space, optuna_searcher, optuna_space, plain
 from platform.sweep.spec import SweepSpec
-from platform.sweep.trials import SweepContext, TrialPlan, run_trial, write_plan
+from platform.sweep.trials import (
+    SweepContext,
+    TrialPlan,
+    read_plan,
+    read_result,
+    run_trial,
+    write_plan,
+)
 
 
 def default_sweep_dir(spec: SweepSpec, base_cfg: ExperimentConfig) -> Path:
     """`runs/sweeps/<sweep>/<base name>_<hash>`: trials of another base config never mix in."""
     digest = hashlib.sha1(dump_yaml(base_cfg).encode()).hexdigest()[:8]
     return resolve_path(base_cfg.output_dir) / "sweeps" / spec.name / f"{base_cfg.name}_{digest}"
+
+
+def reference_setting(spec: SweepSpec, base_cfg: ExperimentConfig) -> dict:
+    """The sweep file's `reference`, else the base config's own values of the swept keys (the
+    preset's, i.e. the paper's choice), else {} (the first setting)."""
+    if spec.reference:
+        return dict(spec.reference)
+    base = flatten(to_dict(base_cfg))
+    return {k: base[k] for k in spec.params if k in base}
 
 
 def run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir: Path,
@@ -81,50 +98,46 @@ def run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir:
             ),
         )
         grid = tuner.fit()
-        rows = []
+        rows, done = [], 0
         for res in grid:
             if res.error is not None or not (res.metrics or {}).get("done"):
                 print(f"[sweep] a trial failed after retries: {res.error}", flush=True)
                 continue
+            done += 1
             trial = res.config["trial"]
-            rows.append({
-                "params": {k: plain(v) for k, v in trial["params"].items()},
-                "seed": trial["seed"],
-                "metrics": {k: v for k, v in res.metrics.items() if k.startswith("eval/")},
-            })
-        param_keys = list(spec.params)
-        table = aggregate(rows, param_keys)
-        shown = list(dict.fromkeys([spec.metric.name, *benchmarks.metrics(base_cfg).table]))
-        text = format_table(table, param_keys, shown)
-        prefix = benchmarks.metrics(base_cfg).per_task
-        tasks = sorted({k for e in table for k in e if prefix and isinstance(k, str) and k.startswith(prefix)})
-        task_text = format_table(table, param_keys, tasks) if tasks else ""
+            for key in trial["runs"]:
+                result = read_result(sweep_dir, key)
+                rows.append({"params": {k: plain(v) for k, v in trial["params"].items()},
+                             "seed": read_plan(sweep_dir, key).seed,
+                             "metrics": {k: v for k, v in result.items()
+                                         if k.startswith("eval/") and isinstance(v, int | float)},
+                             "units": result.get("units", {})})
+        names = benchmarks.metrics(base_cfg)
+        shown = list(dict.fromkeys([spec.metric.name, *names.table]))
+        tasks = sorted({m for r in rows for m in r["units"] if names.per_task and m.startswith(names.per_task)})
+        table = build_table(rows, list(spec.params), shown + tasks, spec.metric.name, spec.metric.mode,
+                            reference_setting(spec, base_cfg), names.counts)
+        text = format_table(table, shown)
+        task_text = format_table(table, tasks, comparisons=False) if tasks else ""
         out = sweep_dir / "results.md"
-        out.write_text(f"# {spec.name}\n\n{text}\n\nPer-task success:\n\n{task_text}\n")
-        (sweep_dir / "results.json").write_text(json.dumps({"rows": rows, "table": table}, indent=1))
+        atomic_write_text(out, f"# {spec.name}\n\n{text}\n\nPer-task success:\n\n{task_text}\n")
+        atomic_write_text(sweep_dir / "results.json", json.dumps({"rows": rows, "table": table}, indent=1))
         plot = sweep_dir / f"{spec.name}_{spec.metric.name.replace('/', '_')}.png"
         plot_table(table, spec.metric.name, plot)
         for path in (out, sweep_dir / "results.json", plot):
             tracker.log_artifact(parent_id, path)
-        summary = {}
-        for entry in table:
-            label = ",".join(f"{k.split('.')[-1]}={v}" for k, v in entry["setting"].items()) or "base"
-            for m in shown:
-                if m in entry:
-                    summary[mlflow_key(f"{m}/{label}/mean")] = entry[m][0]
-                    summary[mlflow_key(f"{m}/{label}/std")] = entry[m][1]
-        tracker.log_metrics(parent_id, summary)
-        tracker.log_metrics(parent_id, {"sweep/wall_s": time.time() - t0,
-                                        "sweep/trials_ok": len(rows)})
+        tracker.log_metrics(parent_id, summary_metrics(table, shown))
+        tracker.log_metrics(parent_id, {"sweep/wall_s": time.time() - t0, "sweep/trials_ok": done})
         n_expected = len(plans) if spec.search.algorithm == "grid" else spec.search.num_samples
-        status = "FINISHED" if len(rows) == n_expected else "FAILED"
+        status = "FINISHED" if done == n_expected else "FAILED"
         tracker.end_run(parent_id, status)
     except BaseException:
         tracker.end_run(parent_id, "KILLED")
         raise
-    print(f"\n[sweep] {spec.name}: {len(rows)} trials in {time.time() - t0:.0f}s\n\n{text}\n")
+    print(f"\n[sweep] {spec.name}: {done} trials in {time.time() - t0:.0f}s\n\n{text}\n")
     if task_text:
         print(f"Per-task success:\n\n{task_text}\n")
     print(f"[sweep] table: {out}\n[sweep] plot: {plot}\n[sweep] MLflow: mlflow ui --backend-store-uri "
           f"{tracker.uri}  (parent run {parent_id})")
-    return {"rows": rows, "table": table, "text": text, "parent_run_id": parent_id}
+    return {"rows": rows, "table": table, "text": text, "parent_run_id": parent_id,
+            "wall_s": time.time() - t0}

@@ -61,6 +61,10 @@ class SweepSpec:
     cpu_per_trial: float = 1.0
     max_failures: int = 2
     description: str = ""
+    # the setting every other is compared against, {param key: value} (a variant's name for a
+    # variants param); empty: the setting whose values the base config has (the paper's
+    # choice, e.g. mask 0.75), else the first listed
+    reference: dict[str, Any] = field(default_factory=dict)
 
 
 def load_sweep(path: str | Path) -> SweepSpec:
@@ -75,6 +79,10 @@ def load_sweep(path: str | Path) -> SweepSpec:
         raise ConfigError(f"{source}: key 'params' expects a mapping of dotted config keys")
     spec = merge(SweepSpec(name="", base=""), data, source)
     _check_params(spec, source)
+    unknown = [k for k in spec.reference if k not in spec.params]
+    if unknown:
+        raise ConfigError(f"{source}: reference key {unknown[0]!r} is not a swept param "
+                          f"(params: {', '.join(spec.params)})")
     return spec
 
 

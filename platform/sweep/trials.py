@@ -124,6 +124,18 @@ def plan_trials(spec: SweepSpec, base_layers: list[Layer], source: str) -> list[
     return []
 
 
+def read_result(sweep_dir: str | Path, key: str) -> dict:
+    """A planned run's `result.json`; units a sweep of an earlier version did not store are
+    recovered from the run's `eval.json` details."""
+    run_dir = Path(sweep_dir) / "trials" / key
+    result = json.loads((run_dir / "result.json").read_text())
+    if "units" not in result and (run_dir / "eval.json").is_file():
+        plan = read_plan(sweep_dir, key)
+        details = json.loads((run_dir / "eval.json").read_text()).get("details", [])
+        result["units"] = benchmarks.units(from_yaml(plan.config_yaml), details)
+    return result
+
+
 def plan_path(sweep_dir: str | Path, key: str) -> Path:
     """Where the driver writes a trial's plan."""
     return Path(sweep_dir) / "plans" / f"{key}.yaml"
@@ -156,7 +168,7 @@ def run_trial(config: dict, ctx: SweepContext) -> None:
             tune.report({**m, "step": s, "run_dir": str(rd), "done": False})
 
         finals.append(_run_planned(plan, Path(ctx.sweep_dir), run_dir, report))
-    final = dict(finals[-1])
+    final = {k: v for k, v in finals[-1].items() if k != "units"}  # the driver reads them from disk
     if len(finals) > 1:
         for key in finals[0]:
             vals = [f[key] for f in finals if isinstance(f.get(key), int | float)]
@@ -181,7 +193,8 @@ def _run_planned(plan: TrialPlan, sweep_dir: Path, run_dir: Path, on_metrics) ->
                                    sweep_dir / "train" / plan.train_key, run_dir, on_metrics)
     result = run_experiment(cfg, run_dir, resume=True, evaluate=True, on_metrics=on_metrics)
     final = {k: v for k, v in result["metrics"].items() if k != "details"}
-    final.update(step=cfg.train.max_steps, run_dir=str(run_dir), checkpoint=result["checkpoint"])
+    final.update(step=cfg.train.max_steps, run_dir=str(run_dir), checkpoint=result["checkpoint"],
+                 units=benchmarks.units(cfg, result["metrics"]["details"]))
     atomic_write_text(done_file, json.dumps(final, indent=1))
     return final
 
@@ -211,6 +224,7 @@ def run_eval_time_trial(cfg: ExperimentConfig, train_cfg: ExperimentConfig, trai
     atomic_write_text(run_dir / "eval.json", json.dumps(metrics, indent=1))
     final = {k: v for k, v in metrics.items() if k != "details"}
     # "checkpoint" is left out on purpose: the callback would copy the shared one into every run
-    final.update(step=cfg.train.max_steps, run_dir=str(run_dir), shared_checkpoint=str(ckpt))
+    final.update(step=cfg.train.max_steps, run_dir=str(run_dir), shared_checkpoint=str(ckpt),
+                 units=benchmarks.units(cfg, metrics["details"]))
     atomic_write_text(run_dir / "result.json", json.dumps(final, indent=1))
     return final

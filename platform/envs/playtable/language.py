@@ -1,7 +1,8 @@
 """Instruction sentences for the 34 play-table tasks: several paraphrases per task for training
 (our own wording, in the spirit of CALVIN's new_playtable.yaml) and one held-out sentence per
-task used only at evaluation (CALVIN's new_playtable_validation.yaml sentences where docs/calvin.md, "Validation sentences",
-2.1 quotes them, otherwise our wording in their style). No sentence is in both sets."""
+task used only at evaluation (CALVIN's new_playtable_validation.yaml sentences where
+docs/calvin.md, "Validation sentences" quotes them, otherwise our wording in their style). No
+sentence is in both sets."""
 
 from __future__ import annotations
 

@@ -1,0 +1,93 @@
+"""Published results: a table a command wrote, with the command, the commit, the date and the
+machine, kept in `results/` and copied verbatim into the README.
+
+`python -m platform.sweep ... --publish results/default_sweep.md` and `python -m
+platform.pipeline ... --publish results/<name>.md` write such a file after a successful run.
+The README holds each file between `<!-- begin results/<name>.md -->` and `<!-- end ... -->`
+markers; `python -m platform.publish` copies the files into those blocks, and a test fails
+when a block and its file differ, so no README figure outlives the command that wrote it.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import platform as std_platform
+from platform.files import atomic_write_text
+from platform.paths import PROJECT_ROOT
+
+README = PROJECT_ROOT / "README.md"
+BLOCK = re.compile(r"(<!-- begin (?P<path>results/[\w.-]+\.md) -->\n)(?P<body>.*?)(<!-- end (?P=path) -->)",
+                   re.S)
+
+
+def code_version(mark_dirty: bool = False) -> str:
+    """The git commit of the checkout (`unknown` outside git); with `mark_dirty`, `+dirty`
+    when tracked files have uncommitted changes."""
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=PROJECT_ROOT, capture_output=True,
+                             text=True, timeout=10).stdout.strip()
+        dirty = mark_dirty and subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=PROJECT_ROOT,
+            capture_output=True, text=True, timeout=10).stdout.strip()
+        return (sha or "unknown") + ("+dirty" if sha and dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def machine() -> str:
+    """`2 cores, Linux x86_64, Python 3.11.7` (what the timing was measured on)."""
+    return (f"{os.cpu_count()} cores, {std_platform.system()} {std_platform.machine()}, "
+            f"Python {std_platform.python_version()}")
+
+
+def publish(dest: str | Path, title: str, body: str, command: str, wall_s: float) -> Path:
+    """Write a published result: provenance lines, then `body` (markdown)."""
+    dest = Path(dest)
+    when = time.strftime("%Y-%m-%d", time.gmtime())
+    text = (f"**{title}.** Written by `{command}` on {when}, commit `{code_version(mark_dirty=True)}`, "
+            f"{machine()}; wall time {wall_s / 60:.1f} min.\n\n{body.strip()}\n")
+    atomic_write_text(dest, text)
+    print(f"[publish] {dest}", flush=True)
+    return dest
+
+
+def command_line() -> str:
+    """This process's command as a user would type it (`python -m platform.x ...`)."""
+    args = list(sys.argv[1:])
+    module = sys.argv[0]
+    if module.endswith("__main__.py"):
+        module = ".".join(Path(module).resolve().relative_to(PROJECT_ROOT).parent.parts)
+    return " ".join(["python -m", module, *args])
+
+
+def readme_blocks(readme: Path = README) -> dict[str, str]:
+    """{results file: the README's copy of it}."""
+    return {m["path"]: m["body"] for m in BLOCK.finditer(readme.read_text())}
+
+
+def sync_readme(readme: Path = README) -> list[str]:
+    """Copy every published file into its README block; returns the blocks that changed."""
+    text = readme.read_text()
+    changed = []
+
+    def fill(m: re.Match) -> str:
+        body = (PROJECT_ROOT / m["path"]).read_text()
+        if body != m["body"]:
+            changed.append(m["path"])
+        return m.group(1) + body + m.group(4)
+
+    new = BLOCK.sub(fill, text)
+    if new != text:
+        atomic_write_text(readme, new)
+    return changed
+
+
+if __name__ == "__main__":
+    for path in sync_readme():
+        print(f"README: updated the block of {path}")

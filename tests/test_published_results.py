@@ -1,0 +1,26 @@
+"""Every figure in the README's results sections comes from a file in results/ that a named
+command wrote (with its commit and date), copied verbatim: a stale copy fails here."""
+
+from __future__ import annotations
+
+import re
+
+from platform.paths import PROJECT_ROOT
+from platform.publish import README, readme_blocks
+
+PROVENANCE = re.compile(r"Written by `python -m platform\.[\w.]+ [^`]+` on \d{4}-\d{2}-\d{2}, commit `[0-9a-f]{40}")
+
+
+def test_readme_result_blocks_are_the_files_the_commands_wrote():
+    blocks = readme_blocks(README)
+    assert {"results/default_sweep.md", "results/reproduce_smoke.md"} <= set(blocks)
+    for path, body in blocks.items():
+        written = (PROJECT_ROOT / path).read_text()
+        assert body == written, f"README's copy of {path} is stale: run `python -m platform.publish`"
+        assert PROVENANCE.search(written), f"{path} does not say which command and commit wrote it"
+
+
+def test_published_tables_state_n_and_intervals():
+    for path in sorted((PROJECT_ROOT / "results").glob("*.md")):
+        text = path.read_text()
+        assert "95 %" in text and "n" in text and "±" not in text.split("\n\n", 1)[1], path

@@ -17,6 +17,7 @@ from typing import Any
 import yaml
 
 from platform.config.calvin import CalvinDataConfig, CalvinEnvConfig
+from platform.config.lerobot import LeRobotDataConfig
 from platform.config.libero import LiberoDataConfig, LiberoEvalConfig
 from platform.config.loader import (
     ConfigError,
@@ -43,6 +44,7 @@ class DataConfig(Extensible):
     calvin: CalvinDataConfig = field(default_factory=lambda: CalvinDataConfig(path=""))
     collect: CollectConfig = field(default_factory=CollectConfig)
     libero: LiberoDataConfig = field(default_factory=LiberoDataConfig)  # benchmark: libero
+    lerobot: LeRobotDataConfig = field(default_factory=LeRobotDataConfig)  # benchmark: lerobot
     ext: dict[str, Any] = field(default_factory=dict, repr=False)  # registered extra sections
 
     def __post_init__(self) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from platform.benchmarks import calvin, calvin_env, libero, playtable
+from platform.benchmarks import calvin, calvin_env, lerobot, libero, playtable
 from platform.benchmarks.base import Benchmark, Metrics
 from platform.config import ConfigError, DataConfig, EvalConfig, ExperimentConfig, suggest
 from platform.config.sections import register_section, unregister_section
@@ -102,3 +102,4 @@ register(playtable.BENCHMARK)  # built-in pybullet play table (collected here, C
 register(calvin.BENCHMARK)  # a downloaded CALVIN split (evaluated on calvin_env)
 register(calvin_env.BENCHMARK)  # CALVIN chains on the official simulator
 register(libero.BENCHMARK)  # LIBERO HDF5 demonstrations and suites
+register(lerobot.BENCHMARK)  # a local LeRobot-format dataset (open-loop evaluation)

@@ -25,8 +25,10 @@ from platform.benchmarks.registry import (
     names,
     prepare,
     register,
+    units,
     unregister,
 )
 
-__all__ = ["Benchmark", "Metrics", "check_eval", "check_model_paths", "register", "unregister", "names", "get", "data_benchmark",
-           "eval_benchmark", "finalize", "metrics", "prepare", "dataset", "with_model_window"]
+__all__ = ["Benchmark", "Metrics", "check_eval", "check_model_paths", "register", "unregister", "names",
+           "get", "data_benchmark", "eval_benchmark", "finalize", "metrics", "prepare", "dataset", "units",
+           "with_model_window"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from platform.benchmarks import calvin, calvin_env, libero, playtable
+from platform.benchmarks import calvin, calvin_env, lerobot, libero, playtable
 from platform.benchmarks.base import Benchmark, Metrics
 from platform.config import ConfigError, DataConfig, EvalConfig, ExperimentConfig, suggest
 from platform.config.sections import register_section, unregister_section
@@ -111,6 +111,13 @@ def metrics(cfg: ExperimentConfig) -> Metrics:
     return bench.metrics(cfg) if bench.metrics is not None else Metrics("eval/score", ("eval/score",))
 
 
+def units(cfg: ExperimentConfig, details: list[dict]) -> dict[str, list[float]]:
+    """The per-unit values (one per chain or episode) of every metric of an evaluation of
+    `cfg`: what the statistics of every results table resample (platform/stats.py)."""
+    bench = eval_benchmark(cfg)
+    return bench.units(details) if bench.units is not None else {}
+
+
 def prepare(cfg: ExperimentConfig, parallel: bool = True) -> Path | None:
     """Make sure the dataset `cfg` trains on exists (collect it if the benchmark can)."""
     bench = data_benchmark(cfg)
@@ -126,3 +133,4 @@ register(playtable.BENCHMARK)  # built-in pybullet play table (collected here, C
 register(calvin.BENCHMARK)  # a downloaded CALVIN split (evaluated on calvin_env)
 register(calvin_env.BENCHMARK)  # CALVIN chains on the official simulator
 register(libero.BENCHMARK)  # LIBERO HDF5 demonstrations and suites
+register(lerobot.BENCHMARK)  # a local LeRobot-format dataset (open-loop evaluation)

@@ -68,17 +68,18 @@ def task_name(path: Path) -> str:
     return path.stem.removesuffix("_demo")
 
 
-def sparse_label_split(n_demos: int, fraction: float, seed: int, task: str) -> np.ndarray:
+def sparse_label_split(n_demos: int, fraction: float, seed: int, task: str | int) -> np.ndarray:
     """(n_demos,) bool: which demos of one task keep their language label.
 
     ceil(fraction * n) demos (at least one when fraction > 0), picked by a permutation seeded
     with (seed, the task's name), so the split is fixed per task and independent of which
-    other files lie beside it and how they sort.
+    other files lie beside it and how they sort. An int `task` (a reader's own task index)
+    seeds with that number instead.
     """
     if n_demos == 0 or fraction <= 0.0:
         return np.zeros(n_demos, dtype=bool)
     k = min(n_demos, max(1, math.ceil(fraction * n_demos - 1e-9)))
-    key = int.from_bytes(hashlib.sha256(task.encode()).digest()[:8], "little")
+    key = task if isinstance(task, int) else int.from_bytes(hashlib.sha256(task.encode()).digest()[:8], "little")
     chosen = np.random.default_rng([seed, key, 7]).permutation(n_demos)[:k]
     out = np.zeros(n_demos, dtype=bool)
     out[chosen] = True

@@ -138,7 +138,7 @@ def load_weights(ckpt: Path) -> dict[str, Any]:
     return saved
 
 
-def fit_state_dict(policy, state: dict[str, Any], source: str, what: str) -> None:
+def fit_state_dict(policy: torch.nn.Module, state: dict[str, Any], source: str, what: str) -> None:
     """Load `state` into `policy` strictly; CheckpointError saying whose weights they are not."""
     own = policy.state_dict()
     missing = sorted(set(own) - set(state))

@@ -174,7 +174,7 @@ def tracker_for(cfg) -> Tracker:
     return tracker_from(cfg.tracking)
 
 
-def tracker_from(t) -> Tracker:
+def tracker_from(t: Any) -> Tracker:
     """The tracker of a TrackingConfig section."""
     return Tracker(t.resolved_uri(), t.experiment, t.connect_timeout_s,
                    {"timeout_s": t.http_timeout_s, "max_retries": t.http_max_retries,

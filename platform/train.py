@@ -48,7 +48,7 @@ def init_weights_from(policy, source: str, which: str = "ema") -> Path:
     saved = load_weights(ckpt)
     key = which if saved.get(which) is not None else "weights"
     fit_state_dict(policy, saved[key], f"train.init_from {ckpt / 'policy.pt'} (key {key!r})",
-                   "the policy this config builds")
+                   "this policy (the one this config builds)")
     print(f"[train] initialised from {ckpt} ({which} weights)", flush=True)
     return ckpt
 

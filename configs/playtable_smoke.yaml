@@ -11,21 +11,21 @@ env:
 data:
   benchmark: playtable
   collect:
-    frames_train: 6000
+    frames_train: 24000   # 6000 gave 0.24 first-instruction success; 24000 0.38 (README, smoke)
     parts: 2
     lang_fraction: 0.01   # CALVIN's label density: about 1 labelled window per 100 frames
     home_prob: 0.5        # half the tasks start near the reset pose, where eval chains start
     action_noise: 0.3     # DART: noisy execution, clean labels, so the policy learns recovery
 train:
-  max_steps: 800
+  max_steps: 1200         # 800 -> 1200 steps: 0.38 -> 0.54 first-instruction success (README, smoke)
   batch_vis: 32
   batch_lang: 32
-  lr: 3.0e-4              # paper 1e-4 at batch 512; a tiny model on tiny batches can go higher
+  lr: 2.0e-3              # paper 1e-4 at batch 512; this tiny model learns fastest at 2e-3 (README)
   warmup_steps: 50
   checkpoint_every: 300
   log_every: 50
 eval:
-  num_chains: 20
+  num_chains: 50          # 20 chains could not tell 0.25 from 0.60 first-instruction success
   chain_length: 5
-  max_steps_per_task: 180
+  max_steps_per_task: 360 # CALVIN's EP_LEN
   num_workers: 2

@@ -7,7 +7,10 @@ noise are in them: which policy training produced (the seed) and which chains it
 on. So:
 - a setting's mean gets a 95 % interval from a hierarchical bootstrap that resamples seeds,
   then units within each drawn seed; with one seed, a rate (values 0/1) gets Wilson's score
-  interval and any other metric a bootstrap over its units;
+  interval and any other metric a bootstrap over its units. A rate's interval is never
+  narrower than Wilson's over all its units (the bootstrap of identical values has no width:
+  20 failed chains are not a certain 0); a count whose units are all equal says so
+  ("no variation") instead of printing a zero-width interval;
 - a difference to the reference setting gets the same bootstrap, paired unit by unit when
   both settings were scored on the same chains (equal seeds and unit counts: the sweep's
   trials share `eval.seed`, hence their chains), and a p-value from a permutation test that
@@ -135,14 +138,19 @@ def estimate(groups: Groups, level: float = LEVEL, n_boot: int = N_BOOT, seed: i
     mean = float(values.mean())
     if rate is None:
         rate = _is_rate(arrays)
-    if len(arrays) == 1 and rate:
+    if rate:
         lo, hi = wilson(int(values.sum()), values.size, level)
-        return Estimate(mean, lo, hi, 1, values.size, "wilson")
+        if len(arrays) == 1:
+            return Estimate(mean, lo, hi, 1, values.size, "wilson")
+    if not rate and np.all(values == values[0]):
+        return Estimate(mean, mean, mean, len(arrays), values.size, "no variation")
     (boots,) = _bootstrap([arrays], np.random.default_rng(seed), n_boot)
     q = (1 - level) / 2
+    b_lo, b_hi = float(np.quantile(boots, q)), float(np.quantile(boots, 1 - q))
     method = "bootstrap(seeds, units)" if len(arrays) > 1 else "bootstrap(units)"
-    return Estimate(mean, float(np.quantile(boots, q)), float(np.quantile(boots, 1 - q)),
-                    len(arrays), values.size, method)
+    if rate:  # never narrower than Wilson over the pooled units
+        return Estimate(mean, min(b_lo, lo), max(b_hi, hi), len(arrays), values.size, method + "+wilson")
+    return Estimate(mean, b_lo, b_hi, len(arrays), values.size, method)
 
 
 def _paired(a: list[np.ndarray], b: list[np.ndarray]) -> bool:
@@ -246,7 +254,9 @@ def compare_all(settings: dict[str, Groups], reference: str, mode: str = "max", 
 
 
 def fmt_estimate(e: Estimate, digits: int = 3) -> str:
-    """`0.600 [0.48, 0.71]`."""
+    """`0.600 [0.48, 0.71]`, or `0.000 (no variation in 20)` when every unit was equal."""
+    if e.method == "no variation":
+        return f"{e.mean:.{digits}f} (no variation in {e.units})"
     return f"{e.mean:.{digits}f} [{e.lo:.2f}, {e.hi:.2f}]"
 
 

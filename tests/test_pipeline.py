@@ -131,7 +131,8 @@ def test_pipeline_runs_skips_unchanged_and_nests_runs(tmp_path, mlflow_uri, data
     assert "eval/avg_len" in aux["outputs"]["metrics"]["seed0"]
     page = (pipe / "report" / "report.html").read_text()
     assert "MDT+Goal ResNets" in page and "data:image/png;base64," in page and "4.31" in page
-    assert "| aux | mdt | 2 |" in (pipe / "report" / "report.md").read_text()
+    report = (pipe / "report" / "report.md").read_text()
+    assert "| aux | mdt | 2 x 2 |" in report and "95 % intervals" in report
     compare = json.loads((pipe / "compare" / "compare.json").read_text())
     assert {r["status"] for r in compare["rows"]} == {"no history"}
 

@@ -91,7 +91,7 @@ def test_seed_to_seed_variation_widens_the_interval():
     seeds = [_bernoulli(p, 100, 9 + i) for i, p in enumerate((0.2, 0.5, 0.8))]
     e = stats.estimate(seeds)
     pooled = scipy_stats.binomtest(150, 300).proportion_ci(method="wilson")
-    assert e.method == "bootstrap(seeds, units)" and e.seeds == 3 and e.units == 300
+    assert e.method == "bootstrap(seeds, units)+wilson" and e.seeds == 3 and e.units == 300
     assert (e.hi - e.lo) > 3 * (pooled.high - pooled.low)
     assert e.lo < 0.35 and e.hi > 0.65
 
@@ -110,6 +110,14 @@ def test_detectable_difference_is_the_power_formula():
     assert stats.detectable_difference(0.1) == pytest.approx((z(0.975) + z(0.8)) * 0.1)
     assert stats.detectable_difference(0.1, m=3) == pytest.approx((z(1 - 0.05 / 6) + z(0.8)) * 0.1)
     assert np.isnan(stats.detectable_difference(0.0))  # no variation: cannot be sized
+
+
+def test_identical_outcomes_never_read_as_certainty():
+    zeros = [np.zeros(10), np.zeros(10)]
+    rate = stats.estimate(zeros)  # two seeds, 20 failed chains: Wilson's bound, not [0, 0]
+    assert rate.lo == 0 and rate.hi == pytest.approx(stats.wilson(0, 20)[1]) and rate.hi > 0.1
+    count = stats.estimate(zeros, rate=False)
+    assert count.method == "no variation" and stats.fmt_estimate(count) == "0.000 (no variation in 20)"
 
 
 def test_a_single_seed_never_reads_as_certainty():

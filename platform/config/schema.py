@@ -115,7 +115,7 @@ class TrainConfig:
 class EvalConfig(Extensible):
     """Evaluation: CALVIN chains (play table or the official calvin_env) and LIBERO suites."""
 
-    num_chains: int = 20
+    num_chains: int = 50  # 20 chains cannot tell 0.25 from 0.6 success (Wilson +-0.2)
     chain_length: int = 5
     max_steps_per_task: int = 360  # CALVIN's EP_LEN
     execute_steps: int = 10  # actions of each predicted chunk run open-loop (authors' code)

@@ -212,7 +212,7 @@ def write_report(tracker, spec, run_id: str, stages: list[str], compare: dict | 
         sections.append(("Reproduction scorecard", note, scorecard_table(scorecard), 6))
     sections.append(("Results tonight, beside the paper",
                      "n = seeds x chains; brackets: 95 % intervals (hierarchical bootstrap over seeds, "
-                     "then chains; Wilson's interval for a rate from one seed).",
+                     "then chains; for a rate at least Wilson's interval over all chains).",
                      results_table(tracker, spec, run_id, stages, metrics, units, counts), None))
     n_reg = 0
     if compare:

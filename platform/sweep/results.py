@@ -83,8 +83,8 @@ def notes(table: dict) -> str:
     """How to read the table: what n counts, the intervals, the test and the detectable size."""
     short = table["primary"].replace("eval/", "")
     text = ("n = seeds x evaluation units (chains or episodes). Brackets: 95 % intervals, a "
-            "hierarchical bootstrap over seeds, then units within a seed (Wilson's interval for a "
-            "rate from a single seed).")
+            "hierarchical bootstrap over seeds, then units within a seed; a rate's interval is at "
+            "least Wilson's over all its units (Wilson's alone for a single seed).")
     if table.get("comparisons"):
         text += (f" Δ and p: each setting against the reference ({table['reference']}), paired "
                  f"over the same evaluation chains, a permutation test within seeds, Holm-corrected "

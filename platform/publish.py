@@ -46,12 +46,14 @@ def machine() -> str:
             f"Python {std_platform.python_version()}")
 
 
-def publish(dest: str | Path, title: str, body: str, command: str, wall_s: float) -> Path:
-    """Write a published result: provenance lines, then `body` (markdown)."""
+def publish(dest: str | Path, title: str, body: str, command: str, wall_s: float | None) -> Path:
+    """Write a published result: provenance lines, then `body` (markdown). `wall_s` None: the
+    command measured no time of its own (it read earlier runs)."""
     dest = Path(dest)
     when = time.strftime("%Y-%m-%d", time.gmtime())
+    took = f"; wall time {wall_s / 60:.1f} min" if wall_s is not None else ""
     text = (f"**{title}.** Written by `{command}` on {when}, commit `{code_version(mark_dirty=True)}`, "
-            f"{machine()}; wall time {wall_s / 60:.1f} min.\n\n{body.strip()}\n")
+            f"{machine()}{took}.\n\n{body.strip()}\n")
     atomic_write_text(dest, text)
     print(f"[publish] {dest}", flush=True)
     return dest
@@ -60,9 +62,12 @@ def publish(dest: str | Path, title: str, body: str, command: str, wall_s: float
 def command_line() -> str:
     """This process's command as a user would type it (`python -m platform.x ...`)."""
     args = list(sys.argv[1:])
-    module = sys.argv[0]
-    if module.endswith("__main__.py"):
-        module = ".".join(Path(module).resolve().relative_to(PROJECT_ROOT).parent.parts)
+    path = Path(sys.argv[0]).resolve()
+    try:
+        parts = path.relative_to(PROJECT_ROOT).with_suffix("").parts
+    except ValueError:
+        return " ".join([sys.argv[0], *args])
+    module = ".".join(parts[:-1] if parts[-1] == "__main__" else parts)
     return " ".join(["python -m", module, *args])
 
 

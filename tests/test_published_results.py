@@ -8,7 +8,8 @@ import re
 from platform.paths import PROJECT_ROOT
 from platform.publish import README, readme_blocks
 
-PROVENANCE = re.compile(r"Written by `python -m platform\.[\w.]+ [^`]+` on \d{4}-\d{2}-\d{2}, commit `[0-9a-f]{40}")
+PROVENANCE = re.compile(r"Written by `python -m (platform|benchmarks)\.[\w.]+ [^`]+` on \d{4}-\d{2}-\d{2}, "
+                        r"commit `[0-9a-f]{40}")
 
 
 def test_readme_result_blocks_are_the_files_the_commands_wrote():

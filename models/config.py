@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import MISSING, dataclass, fields, is_dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 
 def check(ok: bool, name: str, value: Any, why: str) -> None:
@@ -115,6 +115,36 @@ class PolicyIOConfig:
         check_io_sizes(self)
 
 
+@dataclass
+class FastPathConfig:
+    """Speed switches that keep a policy's function: with any of them the outputs agree with the
+    plain path up to float rounding (tests/test_fast_path.py); each one's gain is printed by
+    `python -m benchmarks.perf_targets --switches`. All but channels_last apply at evaluation
+    of a trained checkpoint too (EVAL_TIME_FIELDS)."""
+
+    # sampling: the decoder's noise embeddings, adaLN modulations and cross-attention keys and
+    # values computed once per chunk instead of at every denoising step (they depend only on
+    # sigma or on the fixed context)
+    precompute: bool = True
+    # ResNet weights and activations in channels-last memory (faster mkldnn convolutions on CPU)
+    channels_last: bool = True
+    # torch.compile of the encoders and the decoder step: "off", or a compile mode ("default",
+    # "max-autotune-no-cudagraphs"; "reduce-overhead" also captures CUDA graphs on a GPU)
+    compile: str = "off"
+    # CUDA only: the whole sampling loop (after the observation encoders) replayed as one CUDA
+    # graph per batch size; ignored on CPU
+    cuda_graphs: bool = False
+    # predict_actions under autocast: "float32" (off) or "bfloat16" (on a GPU; on a CPU without
+    # bf16 units it is slower)
+    inference_dtype: str = "float32"
+
+    EVAL_TIME_FIELDS: ClassVar[tuple[str, ...]] = ("precompute", "compile", "cuda_graphs", "inference_dtype")
+
+    def __post_init__(self) -> None:
+        check_choice(self, "fast", "compile", ("off", "default", "reduce-overhead", "max-autotune-no-cudagraphs"))
+        check_choice(self, "fast", "inference_dtype", ("float32", "bfloat16"))
+
+
 def config_to_dict(cfg: Any) -> dict:
     """A nested plain dict of a config dataclass (for logging or YAML)."""
     out = {}
@@ -126,5 +156,5 @@ def config_to_dict(cfg: Any) -> dict:
 
 __all__ = [
     "check", "check_at_least", "check_positive", "check_divisible_by_heads", "check_dropouts", "check_choice",
-    "nest_sections", "check_io_sizes", "PolicyIOConfig", "config_to_dict",
+    "nest_sections", "check_io_sizes", "PolicyIOConfig", "FastPathConfig", "config_to_dict",
 ]

@@ -8,7 +8,8 @@ its normalisation statistics as buffers so that a checkpoint alone is enough to 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
@@ -23,6 +24,10 @@ class Observation:
     rgb_static: torch.Tensor  # (B, H, W, 3) uint8
     rgb_gripper: torch.Tensor  # (B, h, w, 3) uint8
     robot_obs: torch.Tensor | None = None  # (B, 15) float32, raw (unnormalised)
+    # a frozen encoder's outputs for these camera images, read from a per-frame cache (training
+    # only; FrozenEmbedder): a policy then skips that encoder. (B, ...) float16 or float32
+    frozen_static: torch.Tensor | None = None
+    frozen_gripper: torch.Tensor | None = None
 
 
 @dataclass
@@ -47,6 +52,37 @@ class TrainBatch:
     future_rgb_static: torch.Tensor  # (B, H, W, 3) uint8, frame t+v for MGF
     future_rgb_gripper: torch.Tensor  # (B, h, w, 3) uint8
     lang: list[str] | None = None  # B instructions when every window is labelled
+    # the frozen goal encoder's output for goal_rgb_static, from a per-frame cache (B, ...)
+    goal_embedding: torch.Tensor | None = None
+
+
+@dataclass
+class FrozenEmbedder:
+    """A frozen encoder whose outputs a dataset can compute once per frame and cache.
+
+    `embed` maps uint8 camera images (n, H, W, 3) to (n, *shape) exactly as the policy encodes
+    them in evaluation (no augmentation); `fingerprint` names the weights (a hash) and the image
+    preprocessing, so a cache is rebuilt when either changes. `uses` says which batch fields the
+    cache fills: "goal" (TrainBatch.goal_embedding, at goal frames) and/or "obs"
+    (Observation.frozen_static or frozen_gripper, at the window's current frame).
+    """
+
+    camera: str  # "rgb_static" or "rgb_gripper"
+    uses: tuple[str, ...]
+    embed: Callable[[torch.Tensor], torch.Tensor]
+    fingerprint: dict = field(default_factory=dict)
+
+
+def weights_digest(module: nn.Module) -> str:
+    """sha256 of a module's parameters and buffers (names, dtypes, shapes and bytes)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    tensors = list(module.named_parameters()) + list(module.named_buffers())
+    for name, t in sorted(tensors, key=lambda kv: kv[0]):
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(t.detach().to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
 
 
 @dataclass
@@ -70,11 +106,14 @@ def cat_observations(observations: list[Observation]) -> Observation:
     """
     if len(observations) == 1:
         return observations[0]
-    robot = [o.robot_obs for o in observations]
+    def cat(name: str) -> torch.Tensor | None:
+        parts = [getattr(o, name) for o in observations]
+        return None if any(p is None for p in parts) else torch.cat(parts)
+
     return Observation(
         rgb_static=torch.cat([o.rgb_static for o in observations]),
         rgb_gripper=torch.cat([o.rgb_gripper for o in observations]),
-        robot_obs=None if any(r is None for r in robot) else torch.cat(robot),
+        robot_obs=cat("robot_obs"), frozen_static=cat("frozen_static"), frozen_gripper=cat("frozen_gripper"),
     )
 
 
@@ -98,6 +137,10 @@ class Policy(nn.Module, ABC):
 
     def reset(self) -> None:
         """Forget per-episode state (caches of goal embeddings, counters)."""
+
+    def frozen_embedders(self) -> list[FrozenEmbedder]:
+        """The frozen encoders whose per-frame outputs training may read from a cache ([]: none)."""
+        return []
 
     @abstractmethod
     def set_normalization(self, stats: dict) -> None:
@@ -161,7 +204,8 @@ class CameraProprioPolicy(Policy):
 
 
 __all__ = [
-    "Observation", "Goal", "TrainBatch", "PlayBatch", "Policy", "cat_observations", "part_means",
+    "Observation", "Goal", "TrainBatch", "PlayBatch", "FrozenEmbedder", "weights_digest", "Policy",
+    "cat_observations", "part_means",
     "copy_robot_obs_stats", "CameraProprioPolicy",
 ]
 

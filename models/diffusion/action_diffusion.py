@@ -12,13 +12,18 @@ to the raw network output F (B, T, A).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 
 from models.diffusion.config import DiffusionConfig
-from models.diffusion.edm import NetFn, edm_denoise, edm_loss
+from models.diffusion.edm import NetFn, edm_c_noise, edm_denoise, edm_loss, edm_scalings
 from models.diffusion.noise import sample_log_logistic
-from models.diffusion.sampling import make_sigmas, sample
+from models.diffusion.sampling import make_sigmas, sample, sample_indexed
+
+# prepare(c_noise (n,)) -> net_i(c_in x (B, T, A), i) -> F (B, T, A): a network that did the
+# work depending on the noise level alone once per chunk, for the n levels of the schedule
+PrepareFn = Callable[[torch.Tensor], Callable[[torch.Tensor, int], torch.Tensor]]
 
 
 def training_sigmas(cfg: DiffusionConfig, n: int, device: torch.device | str | None = None) -> torch.Tensor:
@@ -42,9 +47,10 @@ def sampling_sigmas(cfg: DiffusionConfig, device: torch.device | str | None = No
                        rho=cfg.karras_rho, device=device)
 
 
-def sample_actions(cfg: DiffusionConfig, net: NetFn, noise: torch.Tensor) -> torch.Tensor:
+def sample_actions(cfg: DiffusionConfig, net: NetFn, noise: torch.Tensor,
+                   sigmas: torch.Tensor | None = None) -> torch.Tensor:
     """Action chunks (B, T, A) in [-1, 1], sampled from noise (B, T, A) ~ N(0, I) as cfg sets it."""
-    sigmas = sampling_sigmas(cfg, noise.device)
+    sigmas = sampling_sigmas(cfg, noise.device) if sigmas is None else sigmas
 
     def denoiser(x_t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         return edm_denoise(net, x_t, s, cfg.sigma_data)
@@ -52,4 +58,28 @@ def sample_actions(cfg: DiffusionConfig, net: NetFn, noise: torch.Tensor) -> tor
     return sample(cfg.sampler, denoiser, noise * sigmas[0], sigmas).clamp(-1.0, 1.0)
 
 
-__all__ = ["training_sigmas", "score_matching_loss", "sampling_sigmas", "sample_actions"]
+def sample_actions_prepared(cfg: DiffusionConfig, prepare: PrepareFn, noise: torch.Tensor,
+                            sigmas: torch.Tensor | None = None, host: list[float] | None = None) -> torch.Tensor:
+    """`sample_actions` for a network that precomputes its per-noise-level work once per chunk.
+
+    The EDM scalings of each level are computed once too; the steps and their arithmetic are
+    the plain sampler's. A CUDA-graph caller passes its static `sigmas` and their `host` floats
+    (the schedule read on the host beforehand, so nothing inside waits for the device).
+    """
+    if sigmas is None:
+        cpu = sampling_sigmas(cfg, "cpu")
+        sigmas, host = cpu.to(noise.device), cpu.tolist()
+    levels = sigmas[:-1]  # the denoiser is never called at the final sigma = 0
+    net_i = prepare(edm_c_noise(levels))
+    c_skip, c_out, c_in = (c.reshape(-1, 1, 1, 1).to(noise.dtype) for c in edm_scalings(levels, cfg.sigma_data))
+
+    def denoiser(x_t: torch.Tensor, i: int) -> torch.Tensor:
+        return c_skip[i] * x_t + c_out[i] * net_i(c_in[i] * x_t, i)
+
+    return sample_indexed(cfg.sampler, denoiser, noise * sigmas[0], sigmas, host).clamp(-1.0, 1.0)
+
+
+__all__ = [
+    "PrepareFn", "training_sigmas", "score_matching_loss", "sampling_sigmas", "sample_actions",
+    "sample_actions_prepared",
+]

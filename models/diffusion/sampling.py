@@ -6,7 +6,10 @@ from sigmas[0] down to sigmas[-1]. Schedules end with an appended 0, and the las
 sigma = 0 returns D(x; sigma_last) for every sampler.
 
 Shapes: x (B, T, A); a denoiser maps (x (B, T, A), sigma (B,)) to D(x; sigma) (B, T, A);
-sigmas (n + 1,) decreasing. The caller passes x already scaled by sigmas[0].
+sigmas (n + 1,) decreasing. The caller passes x already scaled by sigmas[0]. Each sampler is
+written once over an indexed denoiser (x, i) -> D(x; sigmas[i]) (`sample_indexed`), which lets a
+network precompute what depends on the noise level alone; branches read the schedule from the
+host once, so no step waits for the device.
 """
 
 from __future__ import annotations
@@ -94,72 +97,73 @@ def make_sigmas(
     raise ValueError(f"unknown schedule {schedule!r}; valid: {', '.join(SCHEDULES)}")
 
 
-@torch.no_grad()
-def sample_ddim(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
-    """DDIM (= DPM-Solver-1, paper Alg. DDIM sampler) from sigmas[0] to sigmas[-1]; x (B, T, A).
+IndexedDenoiser = Callable[[torch.Tensor, int], torch.Tensor]  # (x, i) -> D(x; sigmas[i])
 
-    x <- (s_next / s) x + (1 - s_next / s) D(x; s): exact in log-sigma when D is constant.
-    One denoiser call per step; the step to s_next = 0 returns D exactly.
-    """
-    b = x.shape[0]
+
+def _indexed(denoiser: Denoiser, sigmas: torch.Tensor, b: int) -> IndexedDenoiser:
+    """A (x, sigma (B,)) denoiser called as (x, i): sigma = sigmas[i] for every row."""
+    return lambda x, i: denoiser(x, sigmas[i].expand(b))
+
+
+def _host(sigmas: torch.Tensor) -> list[float]:
+    """The schedule as Python floats, read once per chunk: the samplers branch on these, so a
+    sampling loop never waits for the device between steps (and can be captured as a graph)."""
+    return sigmas.detach().cpu().tolist()
+
+
+@torch.no_grad()
+def ddim_indexed(
+    den: IndexedDenoiser, x: torch.Tensor, sigmas: torch.Tensor, host: list[float] | None = None
+) -> torch.Tensor:
+    """DDIM over an indexed denoiser (see sample_ddim)."""
     for i in range(len(sigmas) - 1):
-        s, s_next = sigmas[i], sigmas[i + 1]
-        denoised = denoiser(x, s.expand(b))
-        ratio = s_next / s
+        denoised = den(x, i)
+        ratio = sigmas[i + 1] / sigmas[i]
         x = ratio * x + (1.0 - ratio) * denoised
     return x
 
 
 @torch.no_grad()
-def sample_euler(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
-    """Euler in sigma (EDM Alg. 1 without the correction): x <- x + (s_next - s) (x - D) / s.
-
-    One denoiser call per step; the step to s_next = 0 returns D (up to rounding).
-    """
-    b = x.shape[0]
+def euler_indexed(
+    den: IndexedDenoiser, x: torch.Tensor, sigmas: torch.Tensor, host: list[float] | None = None
+) -> torch.Tensor:
+    """Euler over an indexed denoiser (see sample_euler)."""
     for i in range(len(sigmas) - 1):
         s, s_next = sigmas[i], sigmas[i + 1]
-        d = (x - denoiser(x, s.expand(b))) / s
+        d = (x - den(x, i)) / s
         x = x + (s_next - s) * d
     return x
 
 
 @torch.no_grad()
-def sample_heun(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
-    """Heun's 2nd-order method, EDM Alg. 1 deterministic (S_churn = 0).
-
-    Each step is an Euler step plus the trapezoidal correction with the slope at s_next,
-    except the last step to s_next = 0 (the slope is undefined there): 2 n - 1 denoiser calls
-    for n steps ending at 0.
-    """
-    b = x.shape[0]
+def heun_indexed(
+    den: IndexedDenoiser, x: torch.Tensor, sigmas: torch.Tensor, host: list[float] | None = None
+) -> torch.Tensor:
+    """Heun over an indexed denoiser (see sample_heun); `host`: sigmas as floats (read if None)."""
+    host = _host(sigmas) if host is None else host
     for i in range(len(sigmas) - 1):
         s, s_next = sigmas[i], sigmas[i + 1]
-        d = (x - denoiser(x, s.expand(b))) / s
+        d = (x - den(x, i)) / s
         x_next = x + (s_next - s) * d
-        if s_next > 0:
-            d_next = (x_next - denoiser(x_next, s_next.expand(b))) / s_next
+        if host[i + 1] > 0:
+            d_next = (x_next - den(x_next, i + 1)) / s_next
             x_next = x + (s_next - s) * 0.5 * (d + d_next)
         x = x_next
     return x
 
 
 @torch.no_grad()
-def sample_dpmpp_2m(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
-    """DPM-Solver++(2M) (Lu et al. 2022), in k-diffusion's sample_dpmpp_2m form.
-
-    A multistep 2nd-order solver in t = -log(sigma): the first step is DDIM; later steps
-    extrapolate D linearly from the current and previous denoised outputs,
-    D' = (1 + 1 / 2r) D_i - (1 / 2r) D_{i-1} with r = h_last / h. The step to 0 uses D_i alone
-    (k-diffusion does the same), so it returns D exactly. One denoiser call per step.
-    """
-    b = x.shape[0]
+def dpmpp_2m_indexed(
+    den: IndexedDenoiser, x: torch.Tensor, sigmas: torch.Tensor, host: list[float] | None = None
+) -> torch.Tensor:
+    """DPM-Solver++(2M) over an indexed denoiser (see sample_dpmpp_2m); `host` as in heun_indexed."""
+    host = _host(sigmas) if host is None else host
     old_denoised: torch.Tensor | None = None
     h_last: torch.Tensor | None = None
     for i in range(len(sigmas) - 1):
         s, s_next = sigmas[i], sigmas[i + 1]
-        denoised = denoiser(x, s.expand(b))
-        if s_next == 0:
+        denoised = den(x, i)
+        if host[i + 1] == 0:
             x = denoised
             break
         h = torch.log(s) - torch.log(s_next)  # t_next - t with t = -log(sigma)
@@ -174,22 +178,84 @@ def sample_dpmpp_2m(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor) -
     return x
 
 
+@torch.no_grad()
+def sample_ddim(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
+    """DDIM (= DPM-Solver-1, paper Alg. DDIM sampler) from sigmas[0] to sigmas[-1]; x (B, T, A).
+
+    x <- (s_next / s) x + (1 - s_next / s) D(x; s): exact in log-sigma when D is constant.
+    One denoiser call per step; the step to s_next = 0 returns D exactly.
+    """
+    return ddim_indexed(_indexed(denoiser, sigmas, x.shape[0]), x, sigmas)
+
+
+@torch.no_grad()
+def sample_euler(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
+    """Euler in sigma (EDM Alg. 1 without the correction): x <- x + (s_next - s) (x - D) / s.
+
+    One denoiser call per step; the step to s_next = 0 returns D (up to rounding).
+    """
+    return euler_indexed(_indexed(denoiser, sigmas, x.shape[0]), x, sigmas)
+
+
+@torch.no_grad()
+def sample_heun(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
+    """Heun's 2nd-order method, EDM Alg. 1 deterministic (S_churn = 0).
+
+    Each step is an Euler step plus the trapezoidal correction with the slope at s_next,
+    except the last step to s_next = 0 (the slope is undefined there): 2 n - 1 denoiser calls
+    for n steps ending at 0.
+    """
+    return heun_indexed(_indexed(denoiser, sigmas, x.shape[0]), x, sigmas)
+
+
+@torch.no_grad()
+def sample_dpmpp_2m(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
+    """DPM-Solver++(2M) (Lu et al. 2022), in k-diffusion's sample_dpmpp_2m form.
+
+    A multistep 2nd-order solver in t = -log(sigma): the first step is DDIM; later steps
+    extrapolate D linearly from the current and previous denoised outputs,
+    D' = (1 + 1 / 2r) D_i - (1 / 2r) D_{i-1} with r = h_last / h. The step to 0 uses D_i alone
+    (k-diffusion does the same), so it returns D exactly. One denoiser call per step.
+    """
+    return dpmpp_2m_indexed(_indexed(denoiser, sigmas, x.shape[0]), x, sigmas)
+
+
 SAMPLERS: dict[str, Sampler] = {
     "ddim": sample_ddim,
     "euler": sample_euler,
     "heun": sample_heun,
     "dpmpp_2m": sample_dpmpp_2m,
 }
+INDEXED_SAMPLERS: dict[str, Callable[..., torch.Tensor]] = {
+    "ddim": ddim_indexed,
+    "euler": euler_indexed,
+    "heun": heun_indexed,
+    "dpmpp_2m": dpmpp_2m_indexed,
+}
+
+
+def _check_sampler(name: str, sigmas: torch.Tensor) -> None:
+    """Raise for an unknown sampler name or a malformed schedule."""
+    if name not in SAMPLERS:
+        raise ValueError(f"unknown sampler {name!r}; valid: {', '.join(SAMPLERS)}")
+    if sigmas.ndim != 1 or len(sigmas) < 2:
+        raise ValueError(f"sigmas must be 1-D with at least 2 entries, got shape {tuple(sigmas.shape)}")
 
 
 def sample(name: str, denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
     """Run the named sampler (a key of SAMPLERS) from x at sigmas[0]; returns x at sigmas[-1]."""
-    fn = SAMPLERS.get(name)
-    if fn is None:
-        raise ValueError(f"unknown sampler {name!r}; valid: {', '.join(SAMPLERS)}")
-    if sigmas.ndim != 1 or len(sigmas) < 2:
-        raise ValueError(f"sigmas must be 1-D with at least 2 entries, got shape {tuple(sigmas.shape)}")
-    return fn(denoiser, x, sigmas)
+    _check_sampler(name, sigmas)
+    return SAMPLERS[name](denoiser, x, sigmas)
+
+
+def sample_indexed(
+    name: str, den: IndexedDenoiser, x: torch.Tensor, sigmas: torch.Tensor, host: list[float] | None = None
+) -> torch.Tensor:
+    """`sample` with a denoiser told the schedule index i instead of sigma (B,): it may then
+    use work precomputed per noise level (the fast sampling path). Same steps, same arithmetic.
+    `host`: the sigmas as Python floats, if already known (else read once here)."""
+    _check_sampler(name, sigmas)
+    return INDEXED_SAMPLERS[name](den, x, sigmas, host)
 
 
 def denoiser_calls(name: str, sigmas: torch.Tensor) -> int:
@@ -203,7 +269,7 @@ def denoiser_calls(name: str, sigmas: torch.Tensor) -> int:
 
 
 __all__ = [
-    "Denoiser", "Sampler", "SAMPLERS", "SCHEDULES", "exponential_sigmas", "karras_sigmas",
+    "Denoiser", "IndexedDenoiser", "Sampler", "SAMPLERS", "INDEXED_SAMPLERS", "SCHEDULES", "sample_indexed", "exponential_sigmas", "karras_sigmas",
     "make_sigmas", "sample", "sample_ddim", "sample_euler", "sample_heun", "sample_dpmpp_2m",
     "denoiser_calls",
 ]

@@ -126,6 +126,14 @@ class _FrozenCLIP(nn.Module):
             self._frozen._apply(fn)
         return super()._apply(fn, recurse)
 
+    def digest(self) -> str:
+        """sha256 of the frozen weights: what a cache of this encoder's outputs is keyed by."""
+        from models.policy import weights_digest
+
+        if getattr(self, "_digest", None) is None:
+            self._digest = weights_digest(self._model())
+        return self._digest
+
     @property
     def loaded(self) -> bool:
         """Whether frozen weights were loaded (False for an empty path)."""

@@ -21,9 +21,11 @@ class GoalImageEncoder(nn.Module):
         base_width: int = 64,
         pooling: str = "spatial_softmax",
         image_size: int | None = None,
+        channels_last: bool = True,
     ) -> None:
         super().__init__()
-        self.net = ResNet18(out_dim=goal_dim, base_width=base_width, pooling=pooling, image_size=image_size)
+        self.net = ResNet18(out_dim=goal_dim, base_width=base_width, pooling=pooling, image_size=image_size,
+                            channels_last=channels_last)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """(B, H, W, 3) uint8 or (B, 3, H, W) float -> (B, goal_dim)."""

@@ -99,6 +99,7 @@ class ResNet18(nn.Module):
         base_width: int = 64,
         pooling: str = "spatial_softmax",
         image_size: int | None = None,
+        channels_last: bool = True,
     ) -> None:
         super().__init__()
         if pooling not in ("spatial_softmax", "avg"):
@@ -130,12 +131,14 @@ class ResNet18(nn.Module):
             if isinstance(m, BasicBlock):
                 nn.init.zeros_(m.norm2.weight)
         # channels-last weights and activations: faster mkldnn convolutions on CPU
-        self.to(memory_format=torch.channels_last)
+        # (FastPathConfig.channels_last; False keeps plain NCHW memory)
+        self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self.to(memory_format=self.memory_format)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """uint8 (B, H, W, 3) or float (B, 3, H, W) -> (B, out_dim)."""
         x = preprocess_images(images, self.image_size) if images.dtype == torch.uint8 else images
-        x = x.contiguous(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=self.memory_format)
         return self.head(self.pool(self.layers(self.stem(x))))
 
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from models.config import (
+    FastPathConfig,
     PolicyIOConfig,
     check,
     check_at_least,
@@ -46,9 +47,16 @@ class EncoderConfig:
     goal_dim: int = 512  # goal vector width (CLIP's 512 in the paper); = CLIP projection_dim
     lang_dim: int = 512  # language embedding width (CLIP text's 512 in the paper)
     lang_buckets: int = 8192  # hash buckets of the built-in text encoder
+    # a frozen goal encoder (clip; MDT-V's shared token path) takes the goal embeddings that the
+    # training data precomputed once per frame ("auto", used when the batch carries them); the
+    # cached ones are of the un-shifted goal image, so the goal's random shift is gone (the
+    # authors encode a shifted goal at every step: "off"; docs/reference_impl.md, "Frozen CLIP
+    # cost per step"). Trainable goal encoders (resnet, shared in MDT) are never cached.
+    goal_cache: str = "auto"
 
     def __post_init__(self) -> None:
         check_at_least(self, "encoder", ("resnet_base_width",), 1)
+        check_choice(self, "encoder", "goal_cache", ("auto", "off"))
         check_choice(self, "encoder", "pooling", ("spatial_softmax", "avg"))
         check_choice(self, "encoder", "goal_encoder", ("resnet", "shared", "clip"))
         check_choice(self, "encoder", "lang_encoder", ("hashed", "clip", "precomputed"))
@@ -168,6 +176,7 @@ class MDTConfig(PolicyIOConfig):
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     mgf: MGFConfig = field(default_factory=MGFConfig)
     cla: CLAConfig = field(default_factory=CLAConfig)
+    fast: FastPathConfig = field(default_factory=FastPathConfig)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -10,8 +10,11 @@ goal-conditioned representations). Sizes: paper Tab. hyperparameters, MDT-V colu
 The token encoder is pluggable: Voltron V-Cond (`kind="voltron"`, needs `voltron-robotics` and
 its weights on disk) or the offline ViT-S/16 (`kind="vit"`, random init from a seed or a local
 state_dict file; the default, since no weights can be downloaded here). It is frozen: eval mode,
-no gradients, not in the optimiser. Its outputs are recomputed every step, not cached per frame
-in the data cache (the random-shift augmentation then stays exactly the authors').
+no gradients, not in the optimiser. Its outputs per frame and camera can be cached beside the
+dataset (`frozen_embedders`): the goal image's tokens with encoder.goal_cache="auto" (default,
+goal_encoder="shared"), the observations' with token_encoder.obs_cache="auto" (off by default:
+cached observation tokens are of un-shifted images, so the observations' random shift is gone,
+while the authors encode shifted images at every step).
 
 Shapes: B batch, N_img tokens per image, L latents, D transformer width, D_tok token width.
 """
@@ -30,9 +33,9 @@ from models.encoders.resnet import IMAGE_MEAN, IMAGE_STD
 from models.encoders.vit import ViTTokenEncoder, load_vit_weights
 from models.mdt.config import EncoderConfig, MDTConfig, TransformerConfig
 from models.mdt.config import smoke_config as mdt_smoke_config
-from models.mdt.policy import MDTPolicy
+from models.mdt.policy import FROZEN_CACHE_VERSION, MDTPolicy
 from models.mdt.pooling import MAPPooling
-from models.policy import Observation
+from models.policy import FrozenEmbedder, Observation, weights_digest
 
 # what pretrained ViTs expect (Voltron's `preprocess`, DINO / timm ImageNet ViT-S)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -62,6 +65,10 @@ class TokenEncoderConfig:
     # keep the frozen weights in checkpoints (True); False rebuilds them from seed / files on
     # load. Voltron is never saved (its DistilBERT and MAE decoder would come along)
     save_weights: bool = True
+    # "auto": training reads the observation tokens of both cameras from a per-frame cache
+    # (no random shift on the observations then); "off" (default): encoded at every step from
+    # shifted images, as the authors do
+    obs_cache: str = "off"
 
     def __post_init__(self) -> None:
         check_choice(self, "token_encoder", "kind", ("vit", "voltron"))
@@ -72,6 +79,7 @@ class TokenEncoderConfig:
         check(isinstance(self.weights_path, str), "token_encoder.weights_path", self.weights_path,
               "must be a str (a local path or '')")
         check_choice(self, "token_encoder", "normalization", ("imagenet", "authors"))
+        check_choice(self, "token_encoder", "obs_cache", ("auto", "off"))
 
     @property
     def n_tokens(self) -> int:
@@ -202,6 +210,12 @@ class FrozenTokenEncoder(nn.Module):
         self.net.eval()
         return self
 
+    def digest(self) -> str:
+        """sha256 of the frozen network's weights (a token cache's key), computed once."""
+        if getattr(self, "_digest", None) is None:
+            self._digest = weights_digest(self.net)
+        return self._digest
+
     @torch.no_grad()
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """CLIP-normalised float (B, 3, H, W) -> tokens (B, N_img, D_tok), no gradient."""
@@ -281,11 +295,16 @@ class MDTVPolicy(MDTPolicy):
     def _obs_tokens(self, obs: Observation) -> torch.Tensor:
         """Observation -> state tokens (B, L (+1), D): Perceiver latents over both cameras (, proprio)."""
         c = self.cfg
-        static = self._camera_images(obs.rgb_static, c.image_size_static, c.aug_shift_static)
-        gripper = self._camera_images(obs.rgb_gripper, c.image_size_gripper, c.aug_shift_gripper)
-        b = static.shape[0]
-        tok = self.token_encoder(torch.cat([static, gripper]))  # one frozen pass for both cameras
-        lat = self._latents(torch.cat([tok[:b], tok[b:]], dim=1))  # authors: 2 x 196 -> 3 latents
+        if self._obs_cache_active and obs.frozen_static is not None and obs.frozen_gripper is not None:
+            dev = self.robot_obs_mean.device
+            tok_s, tok_g = (t.to(dev, torch.float32) for t in (obs.frozen_static, obs.frozen_gripper))
+        else:
+            static = self._camera_images(obs.rgb_static, c.image_size_static, c.aug_shift_static)
+            gripper = self._camera_images(obs.rgb_gripper, c.image_size_gripper, c.aug_shift_gripper)
+            b = static.shape[0]
+            tok = self.token_encoder(torch.cat([static, gripper]))  # one frozen pass for both cameras
+            tok_s, tok_g = tok[:b], tok[b:]
+        lat = self._latents(torch.cat([tok_s, tok_g], dim=1))  # authors: 2 x 196 -> 3 latents
         if self.proprio_encoder is None:
             return lat
         proprio = self.proprio_encoder(self._norm_robot_obs(obs.robot_obs))[:, None]
@@ -303,6 +322,55 @@ class MDTVPolicy(MDTPolicy):
         x = self._camera_images(images, c.image_size_static, c.aug_shift_static)
         vec = self._latents(self.token_encoder(x)).mean(dim=1)
         return self.transformer.embed_goal_image(vec)
+
+    @property
+    def _obs_cache_active(self) -> bool:
+        """Whether training reads observation tokens from the batch (token_encoder.obs_cache)."""
+        return self.cfg.token_encoder.obs_cache == "auto"
+
+    @property
+    def goal_cache_active(self) -> bool:
+        """Frozen goals: MDT's CLIP, or the shared path through the frozen token encoder."""
+        e = self.cfg.encoder
+        return e.goal_cache == "auto" and e.goal_encoder in ("clip", "shared")
+
+    def _cached_goal_vector(self, emb: torch.Tensor) -> torch.Tensor:
+        """Cached goal tokens (n, N_img, D_tok) -> Perceiver latents' mean (shared); CLIP: as is."""
+        if self.cfg.encoder.goal_encoder != "shared":
+            return super()._cached_goal_vector(emb)
+        return self._latents(emb).mean(dim=1)
+
+    def frozen_embedders(self) -> list[FrozenEmbedder]:
+        """Per camera, the frozen token encoder's tokens (goal and/or observations); CLIP goals as MDT."""
+        c, te = self.cfg, self.token_encoder
+        out = super().frozen_embedders() if c.encoder.goal_encoder == "clip" else []
+        shared_goal = self.goal_cache_active and c.encoder.goal_encoder == "shared"
+        obs = ("obs",) if self._obs_cache_active else ()
+        for camera, size, uses in (("rgb_static", c.image_size_static, (("goal",) if shared_goal else ()) + obs),
+                                   ("rgb_gripper", c.image_size_gripper, obs)):
+            if not uses:
+                continue
+
+            @torch.no_grad()
+            def embed(images: torch.Tensor, size: int = size) -> torch.Tensor:
+                return te(self._camera_images_eval(images, size))
+
+            fp = {"encoder": f"token_encoder_{c.token_encoder.kind}", "weights_sha256": te.digest(),
+                  "version": FROZEN_CACHE_VERSION,
+                  "preprocess": {"resize_to": size, "resize": "bilinear-antialias", "normalize": "clip",
+                                 "token_resize": [te.image_size, "bilinear-antialias"],
+                                 "normalization": c.token_encoder.normalization, "shift": 0},
+                  "shape": [c.token_encoder.n_tokens, te.dim]}
+            out.append(FrozenEmbedder(camera=camera, uses=uses, embed=embed, fingerprint=fp))
+        return out
+
+    def _camera_images_eval(self, images: torch.Tensor, size: int) -> torch.Tensor:
+        """`_camera_images` without the shift: what a cached token was computed from."""
+        x = self._eval_image(images, size)
+        s = self.token_encoder.image_size
+        if x.shape[-1] != s or x.shape[-2] != s:
+            x = F.interpolate(x, size=(s, s), mode="bilinear", align_corners=False, antialias=True)
+        return x
 
     def _cla_features(self, ctx: torch.Tensor) -> torch.Tensor:
         """Encoder output (B, N, D) -> CLA vector (B, D): MAP over all tokens (paper) or one token."""

@@ -5,14 +5,21 @@ Shapes: B batch, T action chunk (10), A action dim (7), N encoder tokens, D mode
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import nn
 
-from models.diffusion.action_diffusion import sample_actions, score_matching_loss, training_sigmas
+from models.diffusion.action_diffusion import (
+    sample_actions,
+    sample_actions_prepared,
+    score_matching_loss,
+    training_sigmas,
+)
 from models.diffusion.edm import edm_c_noise
 from models.encoders.clip import CLIPImageEncoder, CLIPTextEncoder, PrecomputedTextEncoder
 from models.encoders.goal import GoalImageEncoder
-from models.encoders.resnet import ResNet18
+from models.encoders.resnet import ResNet18, preprocess_images
 from models.encoders.text import HashedTextEncoder
 from models.mdt.cla import CLAHead
 from models.mdt.config import MDTConfig
@@ -20,6 +27,7 @@ from models.mdt.mgf import build_mgf_head, mgf_part_losses
 from models.mdt.transformer import MDTTransformer
 from models.policy import (
     CameraProprioPolicy,
+    FrozenEmbedder,
     Goal,
     Observation,
     PlayBatch,
@@ -27,6 +35,9 @@ from models.policy import (
     cat_observations,
     part_means,
 )
+
+# bump when the preprocessing of cached frozen-encoder inputs changes, so old caches are rebuilt
+FROZEN_CACHE_VERSION = 1
 
 
 class MDTPolicy(CameraProprioPolicy):
@@ -38,7 +49,8 @@ class MDTPolicy(CameraProprioPolicy):
         self._build_obs_encoders()
         self.goal_encoder: nn.Module | None = None  # "shared": the static-camera ResNet
         if e.goal_encoder == "resnet":
-            self.goal_encoder = GoalImageEncoder(e.goal_dim, e.resnet_base_width, e.pooling)
+            self.goal_encoder = GoalImageEncoder(e.goal_dim, e.resnet_base_width, e.pooling,
+                                                 channels_last=cfg.fast.channels_last)
         elif e.goal_encoder == "clip":  # frozen, paper Tab. hyperparameters "Goal Image Encoder"
             self.goal_encoder = CLIPImageEncoder(e.clip_vision_path, e.goal_dim)
         # a proprio token is a deviation from the paper (see MDTConfig.use_proprio)
@@ -66,9 +78,9 @@ class MDTPolicy(CameraProprioPolicy):
 
     def _build_obs_encoders(self) -> None:
         """One trainable ResNet-18 per camera (MDT); MDT-V overrides (frozen encoder + Perceiver)."""
-        e, t = self.cfg.encoder, self.cfg.transformer
-        self.static_encoder = ResNet18(t.dim, e.resnet_base_width, e.pooling)
-        self.gripper_encoder = ResNet18(t.dim, e.resnet_base_width, e.pooling)
+        e, t, cl = self.cfg.encoder, self.cfg.transformer, self.cfg.fast.channels_last
+        self.static_encoder = ResNet18(t.dim, e.resnet_base_width, e.pooling, channels_last=cl)
+        self.gripper_encoder = ResNet18(t.dim, e.resnet_base_width, e.pooling, channels_last=cl)
 
     # ----- inputs -----------------------------------------------------------------------------
 
@@ -76,8 +88,8 @@ class MDTPolicy(CameraProprioPolicy):
         """Observation -> state tokens (B, N - 1, D): static, gripper (, proprio)."""
         c = self.cfg
         toks = [
-            self.static_encoder(self._image(obs.rgb_static, c.image_size_static, c.aug_shift_static)),
-            self.gripper_encoder(self._image(obs.rgb_gripper, c.image_size_gripper, c.aug_shift_gripper)),
+            self._net(self.static_encoder)(self._image(obs.rgb_static, c.image_size_static, c.aug_shift_static)),
+            self._net(self.gripper_encoder)(self._image(obs.rgb_gripper, c.image_size_gripper, c.aug_shift_gripper)),
         ]
         if self.proprio_encoder is not None:
             toks.append(self.proprio_encoder(self._norm_robot_obs(obs.robot_obs)))
@@ -87,7 +99,54 @@ class MDTPolicy(CameraProprioPolicy):
         """Goal images uint8 (B, H, W, 3) -> goal tokens (B, 1, D)."""
         x = self._image(images, self.cfg.image_size_static, self.cfg.aug_shift_static)
         enc = self.goal_encoder if self.goal_encoder is not None else self.static_encoder
-        return self.transformer.embed_goal_image(enc(x))
+        return self.transformer.embed_goal_image(self._net(enc)(x))
+
+    def _net(self, module: nn.Module) -> nn.Module:
+        """`module` itself, or its torch.compile'd form with fast.compile (frozen CLIP: never)."""
+        from models.fastpath import compiled
+
+        if isinstance(module, CLIPImageEncoder):  # transformers' model, no_grad: left eager
+            return module
+        return compiled(module, module, "forward", self.cfg.fast.compile)
+
+    def _goal_tokens_of(self, parts: list[TrainBatch]) -> torch.Tensor:
+        """Goal-image tokens (n, 1, D) of the windows of `parts`, concatenated: from their cached
+        frozen-goal embeddings when encoder.goal_cache allows it and every part carries them,
+        else encoded from the goal images."""
+        embs = [p.goal_embedding for p in parts]
+        if self.goal_cache_active and all(e is not None for e in embs):
+            emb = torch.cat(embs).to(self.robot_obs_mean.device, torch.float32)
+            return self.transformer.embed_goal_image(self._cached_goal_vector(emb))
+        return self._goal_image_token(torch.cat([p.goal_rgb_static for p in parts]))
+
+    @property
+    def goal_cache_active(self) -> bool:
+        """Whether training reads the frozen goal encoder's output from the batch (goal_cache)."""
+        return self.cfg.encoder.goal_cache == "auto" and self.cfg.encoder.goal_encoder == "clip"
+
+    def _cached_goal_vector(self, emb: torch.Tensor) -> torch.Tensor:
+        """A cached frozen-goal embedding (n, goal_dim) -> the goal vector the goal MLP takes."""
+        return emb
+
+    def _eval_image(self, images: torch.Tensor, size: int) -> torch.Tensor:
+        """uint8 (B, H, W, 3) -> normalised (B, 3, size, size), never shifted (evaluation's view)."""
+        return preprocess_images(images.to(self.robot_obs_mean.device), size)
+
+    def frozen_embedders(self) -> list[FrozenEmbedder]:
+        """The frozen CLIP goal encoder, when goal_cache is on (its goals: static-camera frames)."""
+        if not self.goal_cache_active:
+            return []
+        enc, size = self.goal_encoder, self.cfg.image_size_static
+
+        @torch.no_grad()
+        def embed(images: torch.Tensor) -> torch.Tensor:
+            return enc(self._eval_image(images, size))
+
+        fp = {"encoder": "clip_image", "weights_sha256": enc.digest(), "version": FROZEN_CACHE_VERSION,
+              "preprocess": {"resize_to": size, "resize": "bilinear-antialias", "normalize": "clip",
+                             "tower_resize": [enc.image_size, "bicubic"], "shift": 0},
+              "shape": [enc.dim]}
+        return [FrozenEmbedder(camera="rgb_static", uses=("goal",), embed=embed, fingerprint=fp)]
 
     def _goal_lang_token(self, texts: list[str]) -> torch.Tensor:
         """B instructions -> goal tokens (B, 1, D)."""
@@ -118,16 +177,15 @@ class MDTPolicy(CameraProprioPolicy):
         c_vis, c_lang = (None, None) if c_noise is None else (c_noise[:n_vis], c_noise[n_vis:])
         if not self.cfg.fuse_batches:
             enc = self.transformer.encode
-            ctxs = [enc(self._goal_image_token(vis.goal_rgb_static), self._obs_tokens(vis.obs), c_vis)]
+            ctxs = [enc(self._goal_tokens_of([vis]), self._obs_tokens(vis.obs), c_vis)]
             ctx_cla = None
             if lang is not None:
                 ctxs.append(enc(self._goal_lang_token(lang.lang), self._obs_tokens(lang.obs), c_lang))
                 if use_cla:
-                    ctx_cla = enc(self._goal_image_token(lang.goal_rgb_static), self._obs_tokens(lang.obs), c_lang)
+                    ctx_cla = enc(self._goal_tokens_of([lang]), self._obs_tokens(lang.obs), c_lang)
             return torch.cat(ctxs), ctx_cla
         obs_tok = self._obs_tokens(cat_observations([p.obs for p in parts]))  # (n_all, N-1, D)
-        goal_imgs = [vis.goal_rgb_static] + ([lang.goal_rgb_static] if use_cla else [])
-        img_goal = self._goal_image_token(torch.cat(goal_imgs))
+        img_goal = self._goal_tokens_of([vis] + ([lang] if use_cla else []))
         goals, enc_obs = [img_goal[:n_vis]], [obs_tok]
         if lang is not None:
             goals.append(self._goal_lang_token(lang.lang))
@@ -164,9 +222,8 @@ class MDTPolicy(CameraProprioPolicy):
             total = ctx.new_zeros(())
         else:
             actions = torch.cat([p.actions for p in parts]).to(device, torch.float32)
-            sm = score_matching_loss(
-                c.diffusion, lambda x_in, c_noise: self.transformer.decode(x_in, c_noise, ctx), actions, sigma
-            )
+            decode = self._net_method(self.transformer, "decode")
+            sm = score_matching_loss(c.diffusion, lambda x_in, c_noise: decode(x_in, c_noise, ctx), actions, sigma)
             sm_parts = part_means(sm, sizes)
             total = sm_parts.sum()
             logs["loss_sm"] = float(sm_parts.mean().detach())
@@ -182,6 +239,12 @@ class MDTPolicy(CameraProprioPolicy):
         total = total / len(parts)
         logs["loss"] = float(total.detach())
         return total, logs
+
+    def _net_method(self, module: nn.Module, name: str) -> Callable:
+        """module.<name>, torch.compile'd with fast.compile."""
+        from models.fastpath import compiled
+
+        return compiled(getattr(module, name), module, name, self.cfg.fast.compile)
 
     def _cla_features(self, ctx: torch.Tensor) -> torch.Tensor:
         """Encoder output (B, N, D) -> CLA vector (B, D): the static-camera token (paper)."""
@@ -199,14 +262,28 @@ class MDTPolicy(CameraProprioPolicy):
         steps on the exponential schedule, paper Tab. hyperparameters). The encoder sees neither
         sigma nor actions, so it runs once per chunk and the sampler runs the decoder only;
         cache_encoder=False re-runs it every step (authors' code), as does the noise-token
-        ablation (transformer.noise_conditioning="token"), whose encoder sees sigma.
+        ablation (transformer.noise_conditioning="token"), whose encoder sees sigma. The
+        cfg.fast switches (precomputed conditioning, CUDA graphs, bf16) change only the speed.
         """
-        obs_tok = self._obs_tokens(obs)
-        goal_tok = self._goal_token(goal)
-        noise = self._start_noise(noise, obs_tok.shape[0])
-        tf = self.transformer
+        from models.fastpath import inference_autocast
+
+        with inference_autocast(self.cfg.fast, self.robot_obs_mean.device):
+            obs_tok = self._obs_tokens(obs)
+            goal_tok = self._goal_token(goal)
+            noise = self._start_noise(noise, obs_tok.shape[0])
+            return self._sample(goal_tok, obs_tok, noise).float()
+
+    def _sample(self, goal_tok: torch.Tensor, obs_tok: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """The sampling loop from the goal and state tokens: plain, precomputed or graph-replayed."""
+        tf, fast = self.transformer, self.cfg.fast
         if self.cfg.cache_encoder and not tf.encoder_needs_noise:
             context = tf.encode(goal_tok, obs_tok)
+            if fast.precompute:
+                from models.fastpath import graphed_sample, prepared_net
+
+                if fast.cuda_graphs and context.is_cuda:
+                    return graphed_sample(self, context, noise)
+                return sample_actions_prepared(self.cfg.diffusion, prepared_net(tf, context, fast.compile), noise)
 
             def net(x_in: torch.Tensor, c_noise: torch.Tensor) -> torch.Tensor:
                 return tf.decode(x_in, c_noise, context)

@@ -63,14 +63,27 @@ class Attention(nn.Module):
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
         """x (B, L, D), context (B, S, D) for cross-attention -> (B, L, D)."""
         if self.cross:
-            q = self.q(x)
-            k, v = self.kv(context).chunk(2, dim=-1)
-        else:
-            q, k, v = self.qkv(x).chunk(3, dim=-1)
+            return self.attend(x, *self.context_kv(context))
+        q, k, v = self.qkv(x).chunk(3, dim=-1)
+        return self._attend_heads(x, self._heads(q), self._heads(k), self._heads(v))
+
+    def context_kv(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cross-attention keys and values of a context (B, S, D) -> 2 x (B, H, S, D / H).
+
+        A sampler's context is fixed over its steps, so the fast path computes them once per chunk.
+        """
+        k, v = self.kv(context).chunk(2, dim=-1)
+        return self._heads(k), self._heads(v)
+
+    def attend(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """Cross-attention of queries x (B, L, D) to precomputed heads k, v (B, H, S, D / H)."""
+        return self._attend_heads(x, self._heads(self.q(x)), k, v)
+
+    def _attend_heads(self, x: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """SDPA over heads, merged back to x's shape, projected (B, L, D)."""
         # is_causal with L != S is SDPA's top-left-aligned mask: the authors' cross-attn quirk
         y = F.scaled_dot_product_attention(
-            self._heads(q), self._heads(k), self._heads(v),
-            dropout_p=self.attn_dropout if self.training else 0.0, is_causal=self.causal,
+            q, k, v, dropout_p=self.attn_dropout if self.training else 0.0, is_causal=self.causal,
         )
         y = y.transpose(1, 2).reshape(x.shape)
         return self.drop(self.proj(y))
@@ -144,13 +157,25 @@ class DecoderBlock(nn.Module):
         self, x: torch.Tensor, context: torch.Tensor, cond: torch.Tensor | None = None
     ) -> torch.Tensor:
         """x (B, T, D), context (B, N, D), cond (B, D) noise embedding (adaLN only) -> (B, T, D)."""
+        return self.forward_prepared(x, self.cross_attn.context_kv(context), self.modulations(cond))
+
+    def modulations(self, cond: torch.Tensor | None) -> tuple[torch.Tensor, ...] | None:
+        """adaLN shift, scale and gate pairs (6 x (B, 1, D)) of a noise embedding cond (B, D)."""
         if self.adaln is None:
+            return None
+        return self.adaln(cond)[:, None].chunk(6, dim=-1)
+
+    def forward_prepared(
+        self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], mods: tuple[torch.Tensor, ...] | None
+    ) -> torch.Tensor:
+        """`forward` with the context's keys/values and the adaLN modulations already computed."""
+        if mods is None:
             x = x + self.self_attn(self.ln1(x))
-            x = x + self.cross_attn(self.ln2(x), context)
+            x = x + self.cross_attn.attend(self.ln2(x), *kv)
             return x + self.mlp(self.ln3(x))
-        sh1, sc1, g1, sh2, sc2, g2 = self.adaln(cond)[:, None].chunk(6, dim=-1)
+        sh1, sc1, g1, sh2, sc2, g2 = mods
         x = x + g1 * self.self_attn(modulate(self.ln1(x), sh1, sc1, self.modulation))
-        x = x + self.cross_attn(self.ln2(x), context)
+        x = x + self.cross_attn.attend(self.ln2(x), *kv)
         return x + g2 * self.mlp(modulate(self.ln3(x), sh2, sc2, self.modulation))
 
 
@@ -279,12 +304,41 @@ class MDTTransformer(nn.Module):
         With noise_conditioning="token" the noise is already in `context` and c_noise is unused.
         """
         cond = self.noise_embedding(c_noise) if self.noise_conditioning == "adaln" else None
+        h = self._embed_actions(x_in)
+        for blk in self.decoder:
+            h = blk(h, context, cond)
+        return self.action_out(self.dec_ln(h))
+
+    def _embed_actions(self, x_in: torch.Tensor) -> torch.Tensor:
+        """Scaled noisy actions (B, T, A) -> decoder input tokens (B, T, D)."""
         h = self.action_in(x_in)
         if self.action_pos is not None:
             h = h + self.action_pos[:, : h.shape[1]]
-        h = self.dec_drop(h)
-        for blk in self.decoder:
-            h = blk(h, context, cond)
+        return self.dec_drop(h)
+
+    def prepare_decoding(
+        self, context: torch.Tensor, c_noise: torch.Tensor
+    ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], list[tuple[torch.Tensor, ...]]]:
+        """The decoder's work that depends on the context or on sigma alone, done once per chunk.
+
+        context (B, N, D) is fixed over a chunk; c_noise (n,) are the schedule's n noise levels,
+        the same for every row. Returns each block's cross-attention keys/values (2 x (B, H, N,
+        D / H)) and adaLN modulations (6 x (n, 1, D)): one pass over those weights per chunk
+        instead of one per denoising step, same values (`decode_step` uses them).
+        """
+        if self.encoder_needs_noise:
+            raise ValueError("noise_conditioning='token': the context depends on sigma; use decode()")
+        kvs = [blk.cross_attn.context_kv(context) for blk in self.decoder]
+        cond = self.noise_embedding(c_noise)  # (n, D)
+        return kvs, [blk.modulations(cond) for blk in self.decoder]
+
+    def decode_step(
+        self, x_in: torch.Tensor, kvs: list[tuple[torch.Tensor, torch.Tensor]], mods: list[tuple[torch.Tensor, ...]]
+    ) -> torch.Tensor:
+        """`decode` from `prepare_decoding`'s keys/values and one level's modulations (6 x (1, 1, D))."""
+        h = self._embed_actions(x_in)
+        for blk, kv, m in zip(self.decoder, kvs, mods, strict=True):
+            h = blk.forward_prepared(h, kv, m)
         return self.action_out(self.dec_ln(h))
 
 

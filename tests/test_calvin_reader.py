@@ -335,7 +335,10 @@ def test_batch_sampler_is_deterministic_per_seed_and_step(ds):
 
 def test_batch_stacks_every_contract_key(ds):
     b = PlayBatchSampler(ds, 6, 4, seed=0).batch(3)
-    assert set(b["vis"]) == set(K.ALL) and set(b["lang"]) == set(K.ALL)
+    # the contract's keys, and the goal frame's id (what frozen goal caches are looked up by)
+    assert set(b["vis"]) == set(K.ALL) | {K.GOAL_FRAME_ID} == set(b["lang"])
+    for part in ("vis", "lang"):
+        assert [decode_frame_id(g) for g in b[part][K.GOAL_RGB_STATIC]] == b[part][K.GOAL_FRAME_ID].tolist()
     assert b["vis"][K.RGB_STATIC].shape == (6, 24, 24, 3) and b["vis"][K.ACTIONS].shape == (6, T, 7)
     assert b["lang"][K.HAS_LANG].all() and all(
         isinstance(x, str) and x for x in b["lang"][K.LANG_TEXT]

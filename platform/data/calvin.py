@@ -193,6 +193,7 @@ class CalvinDataset(WindowIndex):
             K.FUTURE_RGB_STATIC: static[2 * B :],
             K.FUTURE_RGB_GRIPPER: gripper[B:],
             K.FRAME_ID: t.copy(),
+            K.GOAL_FRAME_ID: goal.copy(),
         }
         if lang_indices is None:
             out[K.LANG_TEXT] = [""] * B
@@ -257,6 +258,10 @@ class CalvinDataset(WindowIndex):
         return data
 
     # ---- storage -------------------------------------------------------------------------
+    def read_frames(self, key: str, frame_ids: np.ndarray) -> np.ndarray:
+        """Stored values of `key` (e.g. a camera) at `frame_ids`: what frozen caches encode."""
+        return self._read(key, frame_ids)
+
     def _read(self, key: str, frame_ids: np.ndarray) -> np.ndarray:
         """Values of `key` for an array of frame ids of any shape: (*ids.shape, *value.shape)."""
         if self._cache is not None:

@@ -26,3 +26,10 @@ ALL = (
     FUTURE_RGB_GRIPPER,
     FRAME_ID,
 )
+
+# Optional keys (not every reader or batch has them; not in ALL):
+GOAL_FRAME_ID = "goal_frame_id"  # (B,) int64, frame id of GOAL_RGB_STATIC (frozen goal caches)
+# frozen-encoder outputs read from per-frame caches (platform/data/frozen_cache.py), float16
+GOAL_EMBEDDING = "goal_embedding"  # (B, ...) of the goal frame's static image
+RGB_STATIC_EMBEDDING = "rgb_static_embedding"  # (B, ...) of RGB_STATIC
+RGB_GRIPPER_EMBEDDING = "rgb_gripper_embedding"  # (B, ...) of RGB_GRIPPER

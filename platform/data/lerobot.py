@@ -307,10 +307,14 @@ class LeRobotDataset(WindowIndex):
             K.RGB_STATIC: static[:B], K.RGB_GRIPPER: gripper[:B], K.ROBOT_OBS: self.robot_obs[t],
             K.ACTIONS: self.actions[t[:, None] + np.arange(T)],
             K.GOAL_RGB_STATIC: static[B : 2 * B], K.FUTURE_RGB_STATIC: static[2 * B :],
-            K.FUTURE_RGB_GRIPPER: gripper[B:], K.FRAME_ID: t.copy(),
+            K.FUTURE_RGB_GRIPPER: gripper[B:], K.FRAME_ID: t.copy(), K.GOAL_FRAME_ID: goal.copy(),
             K.LANG_TEXT: [self.lang_text[i] for i in li] if labelled else [""] * B,
             K.HAS_LANG: np.full(B, labelled, dtype=bool),
         }
+
+    def read_frames(self, key: str, frame_ids: np.ndarray) -> np.ndarray:
+        """Stored values of `key` (e.g. a camera) at global `frame_ids`: what frozen caches encode."""
+        return np.asarray(self._arrays[key][np.asarray(frame_ids, dtype=np.int64)])
 
     def sample(self, frame_id: int, rng: np.random.Generator, lang_index: int | None = None) -> dict:
         """One Sample dict for the window starting at global `frame_id`."""

@@ -331,7 +331,7 @@ class LiberoDataset(WindowIndex):
             K.ROBOT_OBS: np.asarray(a["robot_obs"][t]),
             K.ACTIONS: np.asarray(a["actions"][t[:, None] + np.arange(T)]),
             K.GOAL_RGB_STATIC: static[B : 2 * B], K.FUTURE_RGB_STATIC: static[2 * B :],
-            K.FUTURE_RGB_GRIPPER: gripper[B:], K.FRAME_ID: t.copy(),
+            K.FUTURE_RGB_GRIPPER: gripper[B:], K.FRAME_ID: t.copy(), K.GOAL_FRAME_ID: goal.copy(),
         }
         if lang_indices is None:
             out[K.LANG_TEXT] = [""] * B
@@ -340,6 +340,10 @@ class LiberoDataset(WindowIndex):
             out[K.LANG_TEXT] = [self.lang_text[i] for i in li]
             out[K.HAS_LANG] = np.ones(B, dtype=bool)
         return out
+
+    def read_frames(self, key: str, frame_ids: np.ndarray) -> np.ndarray:
+        """Stored values of `key` (e.g. a camera) at global `frame_ids`: what frozen caches encode."""
+        return np.asarray(self._arrays[key][np.asarray(frame_ids, dtype=np.int64)])
 
     def sample(self, frame_id: int, rng: np.random.Generator, lang_index: int | None = None) -> dict:
         """One Sample dict for the window starting at global `frame_id`."""

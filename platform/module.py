@@ -24,14 +24,19 @@ def to_train_batch(stacked: dict[str, Any], with_lang: bool) -> TrainBatch:
     def t(name: str) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(stacked[name]))
 
+    def opt(name: str) -> torch.Tensor | None:  # cached frozen-encoder outputs, when attached
+        return t(name) if name in stacked else None
+
     return TrainBatch(
         obs=Observation(rgb_static=t(keys.RGB_STATIC), rgb_gripper=t(keys.RGB_GRIPPER),
-                        robot_obs=t(keys.ROBOT_OBS).float()),
+                        robot_obs=t(keys.ROBOT_OBS).float(),
+                        frozen_static=opt(keys.RGB_STATIC_EMBEDDING), frozen_gripper=opt(keys.RGB_GRIPPER_EMBEDDING)),
         actions=t(keys.ACTIONS).float(),
         goal_rgb_static=t(keys.GOAL_RGB_STATIC),
         future_rgb_static=t(keys.FUTURE_RGB_STATIC),
         future_rgb_gripper=t(keys.FUTURE_RGB_GRIPPER),
         lang=list(stacked[keys.LANG_TEXT]) if with_lang else None,
+        goal_embedding=opt(keys.GOAL_EMBEDDING),
     )
 
 

@@ -138,6 +138,7 @@ def train(
         from platform.data.lang_embeddings import shipped_lang_embeddings
 
         policy.set_lang_embeddings(*shipped_lang_embeddings(dataset))  # kept in the checkpoint
+    _attach_frozen_caches(cfg, policy, sampler)
     module = PolicyModule(policy, cfg.train, cfg.seed)
 
     ckpt_path, start_step = None, 0
@@ -176,6 +177,19 @@ def train(
     final = latest_checkpoint(run_dir / "checkpoints")
     assert final is not None
     return final
+
+
+def _attach_frozen_caches(cfg: ExperimentConfig, policy, sampler) -> None:
+    """Frozen encoders' outputs per dataset frame, built once and read with every batch
+    (model.encoder.goal_cache, model.token_encoder.obs_cache; platform/frozen.py)."""
+    import torch
+
+    from platform.frozen import attach_frozen_caches
+
+    gpu = torch.cuda.is_available() and cfg.train.accelerator in ("auto", "gpu", "cuda")
+    cached = attach_frozen_caches(policy, sampler, device="cuda" if gpu else "cpu")
+    if cached:
+        print(f"[train] frozen-encoder outputs read from caches: {', '.join(cached)}", flush=True)
 
 
 def run_experiment(

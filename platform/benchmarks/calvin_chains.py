@@ -37,8 +37,8 @@ def evaluate_chains(act_fn: ActFn, chunk_shape: tuple[int, int], cfg: Experiment
                     use_ray: bool, chains: list, factory: Any, sentences: dict[str, str],
                     sequences: str, simulator: str) -> dict:
     """Run `chains` on workers built by `factory`; plain results {"metrics", "details"}."""
+    from platform.eval.multi_env import make_pool
     from platform.eval.protocol import run_chains
-    from platform.eval.workers import WorkerPool
 
     ev = cfg.eval
     missing = sorted({t for c in chains for t in c.tasks} - set(sentences))
@@ -49,11 +49,13 @@ def evaluate_chains(act_fn: ActFn, chunk_shape: tuple[int, int], cfg: Experiment
         from platform.cluster import init_ray
 
         init_ray()
-    n_workers = min(ev.num_workers, ev.num_chains)
-    pool = WorkerPool(lambda: (factory,), n_workers, use_ray=use_ray,
-                      worker_cpus=ev.worker_cpus, max_restarts=ev.max_worker_restarts)
+    k = max(1, min(ev.envs_per_worker, -(-ev.num_chains // ev.num_workers)))  # no idle envs
+    n_workers = min(ev.num_workers, -(-ev.num_chains // k))
+    pool = make_pool(lambda: (factory,), n_workers, k, use_ray=use_ray,
+                     worker_cpus=ev.worker_cpus, max_restarts=ev.max_worker_restarts)
     try:
-        print(f"[eval] {len(chains)} {sequences} chains x {ev.chain_length} on {n_workers} {simulator} "
+        envs = f" x {k} envs" if k > 1 else ""
+        print(f"[eval] {len(chains)} {sequences} chains x {ev.chain_length} on {n_workers}{envs} {simulator} "
               f"workers, {ev.max_steps_per_task} steps per instruction", flush=True)
         out = run_chains(chains, pool, act_fn, chunk_shape, sentences.__getitem__,
                          ev.max_steps_per_task, ev.execute_steps, ev.seed)

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from platform.config.libero import LiberoEnvConfig, LiberoEvalConfig
+from platform.eval.multi_env import make_pool
 from platform.eval.scheduler import ActFn, Call, run_rollouts
 from platform.eval.workers import WorkerPool
 
@@ -177,7 +178,8 @@ def summarize(details: list[dict], env_steps: int, wall_s: float, restarts: int,
 
 def run_libero(act_fn: ActFn, chunk_shape: tuple[int, int], suite: str, cfg: LiberoEvalConfig,
                execute_steps: int, num_workers: int, seed: int, use_ray: bool,
-               worker_cpus: float = 0.0, max_restarts: int = 3, progress: bool = True) -> dict:
+               worker_cpus: float = 0.0, max_restarts: int = 3, progress: bool = True,
+               envs_per_worker: int = 1) -> dict:
     """The whole protocol for one suite: build the pool, run, close; plain dict of results."""
     from platform.envs.libero import MAX_STEPS, canonical_suite, task_names
 
@@ -189,13 +191,14 @@ def run_libero(act_fn: ActFn, chunk_shape: tuple[int, int], suite: str, cfg: Lib
         raise ValueError(f"eval.libero.task_ids {bad} out of range for {suite} ({len(names)} tasks)")
     episodes = make_episodes(ids, cfg.rollouts_per_task)
     max_steps = cfg.max_steps or MAX_STEPS[suite]
-    n = max(1, min(num_workers, len(episodes)))
+    k = max(1, min(envs_per_worker, -(-len(episodes) // max(1, num_workers))))
+    n = max(1, min(num_workers, -(-len(episodes) // k)))
     if use_ray:
         from platform.cluster import init_ray
 
         init_ray()
-    pool = WorkerPool(lambda: (suite, cfg.env), n, use_ray=use_ray, worker_cpus=worker_cpus,
-                      max_restarts=max_restarts, worker_cls=LiberoWorker)
+    pool = make_pool(lambda: (suite, cfg.env), n, k, use_ray=use_ray, worker_cpus=worker_cpus,
+                     max_restarts=max_restarts, worker_cls=LiberoWorker)
     try:
         if progress:
             print(f"[eval] {suite}: {len(ids)} tasks x {cfg.rollouts_per_task} rollouts, "

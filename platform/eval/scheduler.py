@@ -3,8 +3,9 @@ the policy's inference batched across every worker between rounds.
 
 A protocol describes its jobs through `Rollouts` (how a job starts on a worker, what the
 policy is told, what happens after each executed chunk); the scheduler owns everything else:
-which worker runs which job, one batched `act_fn` call per round, one `run_chunk` round trip
-per worker per round, re-queueing the job of a worker that crashed (the pool replaces the
+which worker runs which job, one batched `act_fn` call per round for every environment in
+flight (several per actor with platform/eval/multi_env.py), one `run_chunk` round trip per
+actor per round, re-queueing the job of a worker that crashed (the pool replaces the
 worker), and progress lines. A job's sampler noise comes from its own seeded generator, so
 results do not depend on which worker ran a job or on what else was in the inference batch
 (up to float reduction order in batched matmuls).
@@ -19,6 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from platform.eval.multi_env import pool_slots
 from platform.eval.workers import WorkerPool
 
 # act_fn(obs: dict of stacked arrays (n, ...), instructions: list[str], noise (n, T, A)) -> (n, T, A);
@@ -84,7 +86,7 @@ def run_rollouts(jobs: list[Any], pool: WorkerPool, act_fn: ActFn, chunk_shape: 
     done: dict[int, Any] = {}  # id(job) -> final state
     last_job: dict[int, Any] = {}  # worker -> the job it ran last (its env may be reused)
     counters = {"env_steps": 0, "policy_resets": 0}
-    n_workers = len(pool.workers)
+    n_workers = pool_slots(pool)  # environments: several per actor with eval.envs_per_worker
 
     def requeue(failed: list[int]) -> None:
         for w in failed:
@@ -158,11 +160,11 @@ def run_rollouts(jobs: list[Any], pool: WorkerPool, act_fn: ActFn, chunk_shape: 
                 next_calls[w] = after
             else:
                 finished.append(w)
-        if next_calls:
-            run_calls(next_calls)
-        for w in finished:
+        for w in finished:  # before run_calls: a crash there re-queues the actor's other slots
             slot = slots.pop(w)
             done[id(slot.job)] = slot.state
+        if next_calls:
+            run_calls(next_calls)
         idle = [w for w in range(n_workers) if w not in slots]
         if idle and queue:
             assign(idle)

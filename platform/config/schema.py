@@ -104,7 +104,10 @@ class EvalConfig(Extensible):
     chain_length: int = 5
     max_steps_per_task: int = 360  # CALVIN's EP_LEN
     execute_steps: int = 10  # actions of each predicted chunk run open-loop (authors' code)
-    num_workers: int = 2  # Ray actors, one environment each
+    num_workers: int = 2  # Ray actors
+    # environments per actor: the policy steps all num_workers x envs_per_worker environments
+    # with one batched forward per round (platform/eval/multi_env.py); 1 = one env per actor
+    envs_per_worker: int = 1
     worker_cpus: float = 0.0  # CPUs each actor reserves; 0 lets actors share a trial's cores
     instructions: str = "val"  # val: CALVIN's held-out sentence per task; train: a training one
     seed: int = 0
@@ -126,6 +129,8 @@ class EvalConfig(Extensible):
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
+        if self.envs_per_worker < 1:
+            raise ValueError(f"envs_per_worker must be >= 1, got {self.envs_per_worker}")
         if self.instructions not in ("val", "train"):
             raise ValueError(f"instructions must be 'val' or 'train', got {self.instructions!r}")
         if self.sequences not in ("auto", "official", "playtable"):

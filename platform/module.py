@@ -59,7 +59,11 @@ class StepBatches(torch.utils.data.IterableDataset):
         self.max_steps = max_steps
 
     def __iter__(self):
-        for step in range(self.start_step, self.max_steps):
+        # with n DataLoader workers, worker i makes steps i, i + n, ...; the DataLoader takes
+        # the workers' batches round-robin, so the steps still arrive in order, each once
+        info = torch.utils.data.get_worker_info()
+        wid, n = (0, 1) if info is None else (info.id, info.num_workers)
+        for step in range(self.start_step + wid, self.max_steps, n):
             yield to_play_batch(self.sampler.batch(step))
 
 

@@ -9,12 +9,22 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
 
 import torch
 from torch import nn
 
 from models.config import PolicyIOConfig
+
+
+def _pinned(obj: Any) -> Any:
+    """A copy of a batch dataclass (tensors, lists, None, nested batches) in page-locked memory."""
+    out = {}
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        out[f.name] = v.pin_memory() if isinstance(v, torch.Tensor) else (_pinned(v) if hasattr(v, "pin_memory") else v)
+    return replace(obj, **out)
 
 
 @dataclass
@@ -28,6 +38,10 @@ class Observation:
     # only; FrozenEmbedder): a policy then skips that encoder. (B, ...) float16 or float32
     frozen_static: torch.Tensor | None = None
     frozen_gripper: torch.Tensor | None = None
+
+    def pin_memory(self) -> Observation:
+        """Page-locked copy (DataLoader pin_memory=True calls this), for async copies to a GPU."""
+        return _pinned(self)
 
 
 @dataclass
@@ -54,6 +68,10 @@ class TrainBatch:
     lang: list[str] | None = None  # B instructions when every window is labelled
     # the frozen goal encoder's output for goal_rgb_static, from a per-frame cache (B, ...)
     goal_embedding: torch.Tensor | None = None
+
+    def pin_memory(self) -> TrainBatch:
+        """Page-locked copy (DataLoader pin_memory=True calls this), for async copies to a GPU."""
+        return _pinned(self)
 
 
 @dataclass
@@ -91,6 +109,10 @@ class PlayBatch:
 
     vis: TrainBatch  # windows from all play data (image goals)
     lang: TrainBatch | None = None  # language-labelled windows (both goal kinds)
+
+    def pin_memory(self) -> PlayBatch:
+        """Page-locked copy (DataLoader pin_memory=True calls this), for async copies to a GPU."""
+        return _pinned(self)
 
     def parts(self) -> list[TrainBatch]:
         """[vis] or [vis, lang]: the batches whose losses a training step averages."""

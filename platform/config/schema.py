@@ -70,6 +70,14 @@ class TrainConfig:
     log_every: int = 25
     num_threads: int = 0  # torch threads; 0: leave torch's default
     num_workers: int = 0  # DataLoader workers; sampling from memmaps is cheap
+    # on a GPU: DataLoader workers preparing batches ahead (each keeps prefetch_factor ready)
+    # and page-locked batches, so host-to-device copies overlap the step (num_workers > 0 wins)
+    gpu_num_workers: int = 2
+    prefetch_factor: int = 2
+    pin_memory: str = "auto"  # auto: on when training on a GPU; on; off
+    # AdamW as one fused kernel (CPU and CUDA): same update, about 2x faster on 88 M parameters
+    # on a CPU (benchmarks/perf_targets.py --switches); false: torch's default implementation
+    fused_adamw: bool = True
     accelerator: str = "auto"
     precision: str = "32-true"
     grad_clip: float = 1.0
@@ -94,6 +102,11 @@ class TrainConfig:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if self.pin_memory not in ("auto", "on", "off"):
+            raise ValueError(f"pin_memory must be 'auto', 'on' or 'off', got {self.pin_memory!r}")
+        if self.gpu_num_workers < 0 or self.prefetch_factor < 1:
+            raise ValueError(f"need gpu_num_workers >= 0 and prefetch_factor >= 1, got "
+                             f"{self.gpu_num_workers}, {self.prefetch_factor}")
 
 
 @dataclass

@@ -80,6 +80,14 @@ def ema_decay(step: int, power: float, max_decay: float) -> float:
     return min(max_decay, 1.0 - (1.0 + step) ** (-power))
 
 
+def adamw_impl(params: list[torch.Tensor], fused: bool) -> dict[str, bool]:
+    """AdamW's implementation: fused (one kernel over all parameters; CPU and CUDA) when asked
+    and every parameter lives there, else torch's default (foreach)."""
+    if fused and params and all(p.device.type in ("cpu", "cuda") for p in params):
+        return {"fused": True}
+    return {}
+
+
 class PolicyModule(L.LightningModule):
     """Wraps a Policy for Lightning; `ema_state` holds the evaluation weights."""
 
@@ -128,7 +136,8 @@ class PolicyModule(L.LightningModule):
         """AdamW over all parameters with warm-up + cosine schedule, stepped per step."""
         cfg = self.train_cfg
         params = [p for p in self.policy.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
+        opt = torch.optim.AdamW(params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay,
+                                **adamw_impl(params, getattr(cfg, "fused_adamw", False)))
         sched = torch.optim.lr_scheduler.LambdaLR(
             opt,
             lambda step: lr_factor(

@@ -154,9 +154,7 @@ def train(
         return last
 
     loader = torch.utils.data.DataLoader(
-        StepBatches(sampler, start_step, cfg.train.max_steps),
-        batch_size=None,
-        num_workers=cfg.train.num_workers,
+        StepBatches(sampler, start_step, cfg.train.max_steps), batch_size=None, **_loader_options(cfg),
     )
     trainer = L.Trainer(
         max_steps=cfg.train.max_steps,
@@ -177,6 +175,20 @@ def train(
     final = latest_checkpoint(run_dir / "checkpoints")
     assert final is not None
     return final
+
+
+def _loader_options(cfg: ExperimentConfig) -> dict:
+    """DataLoader workers, prefetch and pinned memory: on a GPU, batches are made ahead in
+    worker processes and page-locked (train.gpu_num_workers, prefetch_factor, pin_memory)."""
+    import torch
+
+    tc = cfg.train
+    gpu = torch.cuda.is_available() and tc.accelerator in ("auto", "gpu", "cuda")
+    workers = tc.num_workers or (tc.gpu_num_workers if gpu else 0)
+    opts: dict = {"num_workers": workers, "pin_memory": tc.pin_memory == "on" or (tc.pin_memory == "auto" and gpu)}
+    if workers > 0:
+        opts["prefetch_factor"] = tc.prefetch_factor
+    return opts
 
 
 def _attach_frozen_caches(cfg: ExperimentConfig, policy, sampler) -> None:

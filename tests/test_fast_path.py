@@ -1,0 +1,184 @@
+"""The fast path (models.config.FastPathConfig, models/fastpath.py, fused AdamW, the data loader)
+changes the speed, not the function: its outputs agree with the plain path's, and the sampling
+loop never waits for the device between steps."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from models.config import FastPathConfig
+from models.diffusion.action_diffusion import sample_actions_prepared, sampling_sigmas
+from models.diffusion.config import DiffusionConfig
+from models.diffusion.sampling import SAMPLERS, SCHEDULES, sample
+from models.encoders.resnet import ResNet18
+from models.mdt.mdtv import MDTVPolicy
+from models.mdt.policy import MDTPolicy
+from models.policy import Goal
+from tests.test_mdtv import tiny_config as tiny_mdtv_config
+from tests.test_models_mdt import INSTR, make_obs, make_play_batch, tiny_config
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+
+def _pair(make, cfg, **fast):
+    """Two policies of cfg with the same weights: plain (precompute off) and with `fast` switches."""
+    torch.manual_seed(0)
+    plain = make(dataclasses.replace(cfg, fast=FastPathConfig(precompute=False))).eval()
+    other = make(dataclasses.replace(cfg, fast=FastPathConfig(**fast))).eval()
+    other.load_state_dict(plain.state_dict())
+    return plain, other
+
+
+def _act(pol, b: int = 3, image_goal: bool = False) -> torch.Tensor:
+    obs = make_obs(pol.cfg, b, seed=1)
+    goal = Goal(rgb_static=make_obs(pol.cfg, b, seed=2).rgb_static) if image_goal else Goal(lang=INSTR[:b])
+    noise = torch.randn(b, pol.cfg.action_chunk, pol.cfg.action_dim, generator=torch.Generator().manual_seed(4))
+    return pol.predict_actions(obs, goal, noise)
+
+
+@pytest.mark.parametrize("sampler", sorted(SAMPLERS))
+@pytest.mark.parametrize("schedule", SCHEDULES)
+def test_precomputed_decoder_work_gives_the_plain_samplers_actions(sampler: str, schedule: str) -> None:
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, diffusion=dataclasses.replace(cfg.diffusion, sampler=sampler, schedule=schedule,
+                                                                   sampling_steps=4))
+    plain, fast = _pair(MDTPolicy, cfg, precompute=True)
+    for b in (1, 3):
+        assert torch.allclose(_act(plain, b), _act(fast, b), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("variant", ["mdtv", "encoder_free", "noise_token", "authors_quirks"])
+def test_precompute_agrees_for_mdtv_and_the_decoder_ablations(variant: str) -> None:
+    make, cfg = MDTPolicy, tiny_config()
+    t = cfg.transformer
+    if variant == "mdtv":
+        make, cfg = MDTVPolicy, tiny_mdtv_config()
+    elif variant == "encoder_free":
+        cfg = dataclasses.replace(cfg, transformer=dataclasses.replace(t, architecture="encoder_free"))
+    elif variant == "noise_token":  # the context depends on sigma: the plain loop runs, same actions
+        cfg = dataclasses.replace(cfg, transformer=dataclasses.replace(t, noise_conditioning="token"))
+    else:
+        cfg = dataclasses.replace(cfg, transformer=dataclasses.replace(
+            t, causal_cross_attention=True, action_pos_emb=False, adaln_zero_init=False, adaln_modulation="authors"))
+    plain, fast = _pair(make, cfg, precompute=True)
+    assert torch.allclose(_act(plain), _act(fast), rtol=0, atol=1e-6)
+    assert torch.allclose(_act(plain, image_goal=True), _act(fast, image_goal=True), rtol=0, atol=1e-6)
+
+
+class NoDeviceRead(torch.Tensor):
+    """A tensor that fails the test when its value is read on the host (a device sync on a GPU)."""
+
+    READS = {torch.Tensor.item, torch.Tensor.tolist, torch.Tensor.__bool__, torch.Tensor.__float__,
+             torch.Tensor.cpu, torch.Tensor.numpy, torch.Tensor.__int__}
+
+    @classmethod
+    def __torch_function__(cls, func, types, args=(), kwargs=None):  # noqa: ANN001, ANN206
+        if func in cls.READS:
+            raise AssertionError(f"the sampling loop read a device value ({func.__name__})")
+        return super().__torch_function__(func, types, args, kwargs or {})
+
+
+@pytest.mark.parametrize("sampler", sorted(SAMPLERS))
+def test_the_sampling_loop_never_reads_the_device_between_steps(sampler: str) -> None:
+    cfg = DiffusionConfig(sampler=sampler, sampling_steps=5)
+    cpu = sampling_sigmas(cfg, "cpu")
+    sigmas, host = cpu.as_subclass(NoDeviceRead), cpu.tolist()
+    noise = torch.randn(2, 10, 7).as_subclass(NoDeviceRead)
+
+    def prepare(c_noise: torch.Tensor):
+        return lambda x_in, i: 0.5 * x_in + c_noise[i]  # any network of (c_in x, level i)
+
+    out = sample_actions_prepared(cfg, prepare, noise, sigmas, host)
+    assert out.shape == (2, 10, 7)
+    if sampler in ("ddim", "euler"):  # these never branch on sigma: the plain loop reads nothing
+        sample(sampler, lambda x, s: 0.5 * x, noise * sigmas[0], sigmas)
+
+
+def test_channels_last_changes_the_memory_format_not_the_outputs() -> None:
+    torch.manual_seed(0)
+    a = ResNet18(32, base_width=8, channels_last=True)
+    b = ResNet18(32, base_width=8, channels_last=False)
+    b.load_state_dict(a.state_dict())
+    assert a.stem[0].weight.is_contiguous(memory_format=torch.channels_last)
+    assert b.stem[0].weight.is_contiguous()
+    x = torch.randint(0, 256, (2, 32, 32, 3), dtype=torch.uint8)
+    assert torch.allclose(a(x), b(x), atol=1e-5)
+    plain, other = _pair(MDTPolicy, tiny_config(), precompute=True, channels_last=False)
+    assert torch.allclose(_act(plain), _act(other), atol=1e-5)
+
+
+def test_bf16_inference_stays_close_to_fp32_and_cuda_graphs_are_ignored_on_the_cpu() -> None:
+    plain, bf16 = _pair(MDTPolicy, tiny_config(), inference_dtype="bfloat16")
+    a, b = _act(plain), _act(bf16)
+    assert b.dtype == torch.float32 and (a - b).abs().mean() < 5e-2
+    plain, graphs = _pair(MDTPolicy, tiny_config(), cuda_graphs=True)
+    assert torch.equal(_act(plain), _act(graphs))
+
+
+def test_fast_switches_apply_at_evaluation_except_the_memory_format() -> None:
+    from platform.evaluate import eval_time_keys
+
+    keys = eval_time_keys(tiny_config())
+    assert {"model.fast.precompute", "model.fast.compile", "model.fast.cuda_graphs",
+            "model.fast.inference_dtype"} <= keys
+    assert "model.fast.channels_last" not in keys
+    with pytest.raises(ValueError, match="fast.compile"):
+        FastPathConfig(compile="fastest")
+
+
+def test_fused_adamw_takes_the_same_steps_as_the_default_adamw() -> None:
+    from platform.module import adamw_impl
+
+    torch.manual_seed(0)
+    a = MDTPolicy(tiny_config()).train()
+    b = MDTPolicy(tiny_config()).train()
+    b.load_state_dict(a.state_dict())
+    pa, pb = [p for p in a.parameters() if p.requires_grad], [p for p in b.parameters() if p.requires_grad]
+    assert adamw_impl(pa, True) == {"fused": True} and adamw_impl(pa, False) == {}
+    opts = [torch.optim.AdamW(p, lr=1e-3, betas=(0.9, 0.9), weight_decay=0.05, **adamw_impl(p, f))
+            for p, f in ((pa, True), (pb, False))]
+    batch = make_play_batch(tiny_config(), b=2)
+    for step in range(3):
+        for pol, opt in zip((a, b), opts, strict=True):
+            torch.manual_seed(step)
+            loss, _ = pol.compute_loss(batch)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    for x, y in zip(pa, pb, strict=True):
+        assert torch.allclose(x, y, rtol=1e-4, atol=1e-5)  # within 1 % of one step (lr 1e-3)
+
+
+@pytest.mark.slow
+def test_compiled_networks_give_the_eager_outputs() -> None:
+    plain, comp = _pair(MDTPolicy, tiny_config(), compile="default")
+    assert torch.allclose(_act(plain), _act(comp), atol=1e-4)
+    batch = make_play_batch(tiny_config(), b=2)
+    losses = []
+    for pol in (plain, comp):
+        pol.train()
+        torch.manual_seed(3)
+        losses.append(pol.compute_loss(batch)[0])
+    assert torch.allclose(losses[0], losses[1], rtol=1e-4, atol=1e-5)
+
+
+class _Steps:
+    """A picklable stand-in for PlayBatchSampler: batch(step) tells which step it was."""
+
+    def batch(self, step: int) -> dict:
+        arr = {k: np.full((1, 2, 2, 3), step, dtype=np.uint8) for k in ("rgb_static", "rgb_gripper", "goal_rgb_static",
+                                                                         "future_rgb_static", "future_rgb_gripper")}
+        return {"vis": {**arr, "robot_obs": np.zeros((1, 15), np.float32), "actions": np.zeros((1, 10, 7), np.float32),
+                        "lang_text": [""]}, "lang": None}
+
+
+def test_dataloader_workers_make_each_step_once_and_in_order() -> None:
+    from platform.module import StepBatches
+
+    loader = torch.utils.data.DataLoader(StepBatches(_Steps(), 3, 11), batch_size=None, num_workers=2,
+                                         prefetch_factor=2)
+    assert [int(b.vis.obs.rgb_static[0, 0, 0, 0]) for b in loader] == list(range(3, 11))

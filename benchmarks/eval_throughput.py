@@ -26,6 +26,7 @@ import statistics
 import numpy as np
 import torch
 
+from benchmarks.mdt_speed import load_average
 from models.mdt.config import PRESETS
 from models.mdt.policy import MDTPolicy
 from platform.cluster import init_ray
@@ -102,6 +103,7 @@ def main() -> None:
     print(f"== eval throughput: MDT {args.preset} in the driver ({args.threads} threads), play table "
           f"{cfg.image_size_static}/{cfg.image_size_gripper} px, {cores} cores, {args.chains} chains x "
           f"{args.max_steps} steps ==")
+    print(f"load average before: {load_average()}")
     settings = [(w, k) for k in envs for w in workers]
     rates: dict[tuple[int, int], list[float]] = {s: [] for s in settings}
     counts: dict[tuple[int, int], Counting] = {}
@@ -128,6 +130,7 @@ def main() -> None:
     print(f"workers {w} x {k} envs, one forward per env: {statistics.median(unbatched):7.1f} chains/min "
           f"({act.forwards / act.rounds:.1f} forwards per round) -> batched / per-env "
           f"x{statistics.median(batched) / statistics.median(unbatched):.2f}")
+    print(f"load average after: {load_average()}")
     best = max(rates, key=lambda s: statistics.median(rates[s]))
     one = statistics.median(rates[(workers[-1], 1)]) if 1 in envs else float("nan")
     print(f"most chains/min: {best[0]} workers x {best[1]} envs ({statistics.median(rates[best]):.1f}); "

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.mdt_speed import make_batch, paired_medians
+from benchmarks.mdt_speed import load_average, make_batch, paired_medians
 from benchmarks.perf_targets import build, configs, train_step, with_goal_embeddings
 from models.mdt.mdtv import MDTVPolicy
 from models.mdt.mdtv import paper_config as mdtv_paper
@@ -110,6 +110,7 @@ def main() -> None:
 
         vision, text = random_clip_dirs()
     print(f"== frozen-encoder caches on cpu, {torch.get_num_threads()} threads, {args.frames} frames ==")
+    print(f"load average before: {load_average()}")
     cfgs = configs(vision, text, "off", device)
     with tempfile.TemporaryDirectory() as tmp:
         ds = _split(Path(tmp), args.frames)
@@ -135,6 +136,7 @@ def main() -> None:
               f"fast training step consumes {train:6.2f} samples/s")
         print(f"  -> reader / training x{ratio:.0f} (target >= {TARGET_DATA:.0f}x: "
               f"{'met' if ratio >= TARGET_DATA else 'NOT met'})")
+        print(f"load average after: {load_average()}")
 
 
 if __name__ == "__main__":

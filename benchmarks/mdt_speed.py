@@ -25,6 +25,16 @@ from models.policy import Goal, Observation, PlayBatch, TrainBatch
 INSTR = ["open the drawer", "push the red block left", "turn on the lamp", "lift the pink block"]
 
 
+def load_average() -> str:
+    """The 1, 5 and 15 minute load averages: how busy a shared machine was while timing."""
+    import os
+
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "unknown"
+
+
 def _sync(device: torch.device) -> None:
     """Wait for queued GPU work so timings are real."""
     if device.type == "cuda":

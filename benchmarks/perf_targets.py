@@ -37,7 +37,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from benchmarks.mdt_speed import INSTR, make_batch, make_obs, paired_medians
+from benchmarks.mdt_speed import INSTR, load_average, make_batch, make_obs, paired_medians
 from models.config import FastPathConfig
 from models.mdt.config import MDTConfig, paper_clip_config
 from models.mdt.policy import MDTPolicy
@@ -231,6 +231,7 @@ def main() -> None:
     w, r = (1, 3) if args.quick else (1, 5)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     print(f"== paper_clip on {name}, torch {torch.__version__}, {torch.get_num_threads()} threads, {weights} ==")
+    print(f"load average before: {load_average()}")
     cfgs = configs(vision, text, args.compile, device)
     ratios = {}
     if args.only in (None, "train"):
@@ -239,6 +240,7 @@ def main() -> None:
         ratios["latency"] = run_latency(cfgs, device, w, r)
     if args.switches:
         run_switches(cfgs, device, b, w, r)
+    print(f"load average after: {load_average()}")
     print("summary: " + ", ".join(f"{k} x{v:.2f} (target {TARGETS[k]:.0f}x)" for k, v in ratios.items()))
 
 

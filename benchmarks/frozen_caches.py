@@ -45,7 +45,9 @@ TARGET_DATA = 5.0
 
 def _split(root: Path, frames: int) -> CalvinDataset:
     """A synthetic CALVIN split of `frames` frames at 224 / 84 px, read through the frame cache."""
-    n_seg = 3
+    if frames < 64:
+        raise SystemExit("--frames must be >= 64 (the fixture's language windows are 64 frames)")
+    n_seg = max(1, frames // 100)  # segments of 100+ frames
     seg = [frames // n_seg] * (n_seg - 1) + [frames - (frames // n_seg) * (n_seg - 1)]
     write_official_calvin_split(root, segment_lengths=seg, image_size=224, gripper_size=84, tactile_size=(16, 12),
                                 n_lang=max(4, frames // 50), validation=False)

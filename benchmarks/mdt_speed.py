@@ -6,6 +6,8 @@ Training: fwd + bwd + AdamW on a PlayBatch of B vis + B lang windows (all losses
 is fuse_batches=False (vis, lang and CLA passes run separately, as the authors' training_step).
 Latency: predict_actions (10 DDIM steps) at B=1 and B=8 with a language goal; baseline is
 cache_encoder=False (transformer encoder re-run at every denoising step, as the authors' code).
+Both baselines change one thing each; the targets of the fast path against everything the
+authors' code does per step, frozen CLIP included, are benchmarks/perf_targets.py's.
 """
 
 from __future__ import annotations

@@ -122,9 +122,9 @@ class FastPathConfig:
     `python -m benchmarks.perf_targets --switches`. All but channels_last apply at evaluation
     of a trained checkpoint too (EVAL_TIME_FIELDS)."""
 
-    # sampling: the decoder's noise embeddings, adaLN modulations and cross-attention keys and
-    # values computed once per chunk instead of at every denoising step (they depend only on
-    # sigma or on the fixed context)
+    # sampling: the decoder's noise embeddings and adaLN modulations, and its cross-attention
+    # to the fixed context with the q and output projections folded in, computed once per chunk
+    # instead of at every denoising step (they depend only on sigma or on the context)
     precompute: bool = True
     # ResNet weights and activations in channels-last memory (faster mkldnn convolutions on CPU)
     channels_last: bool = True

@@ -52,17 +52,17 @@ def compiled(fn: Callable, owner: nn.Module, name: str, mode: str) -> Callable:
 
 
 def prepared_net(tf: nn.Module, context: torch.Tensor, compile_mode: str = "off") -> Callable:
-    """A `PrepareFn` for sample_actions_prepared: MDT's decoder with its keys/values and adaLN
+    """A `PrepareFn` for sample_actions_prepared: MDT's decoder with its folded cross-attention and adaLN
     modulations computed once per chunk, and its step compiled when compile_mode is not "off"."""
     step = compiled(tf.decode_step, tf, "decode_step", compile_mode)
 
     def prepare(c_noise: torch.Tensor) -> Callable[[torch.Tensor, int], torch.Tensor]:
-        kvs, mods = tf.prepare_decoding(context, c_noise)
+        folded, mods = tf.prepare_decoding(context, c_noise)
         # one level's modulations per step, sliced here so the (compiled) step sees fixed shapes
         per_level = [[tuple(t[i : i + 1] for t in m) for m in mods] for i in range(c_noise.shape[0])]
 
         def net_i(x_in: torch.Tensor, i: int) -> torch.Tensor:
-            return step(x_in, kvs, per_level[i])
+            return step(x_in, folded, per_level[i])
 
         return net_i
 

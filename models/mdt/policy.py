@@ -278,7 +278,7 @@ class MDTPolicy(CameraProprioPolicy):
         tf, fast = self.transformer, self.cfg.fast
         if self.cfg.cache_encoder and not tf.encoder_needs_noise:
             context = tf.encode(goal_tok, obs_tok)
-            if fast.precompute:
+            if fast.precompute and not self.training:  # folded attention has no dropout
                 from models.fastpath import graphed_sample, prepared_net
 
                 if fast.cuda_graphs and context.is_cuda:

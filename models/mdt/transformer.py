@@ -15,6 +15,7 @@ the noise token last, so token i < N means the same thing in every variant.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -78,6 +79,34 @@ class Attention(nn.Module):
     def attend(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Cross-attention of queries x (B, L, D) to precomputed heads k, v (B, H, S, D / H)."""
         return self._attend_heads(x, self._heads(self.q(x)), k, v)
+
+    def fold_context(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Cross-attention to a fixed context (B, S, D) with the query projection folded into the
+        keys and the output projection into the values, once per chunk.
+
+        Per head h: scores = (x Wq_h^T + bq_h) k_h^T / sqrt(d) = x M_h + c_h and out =
+        sum_h A_h (v_h Wp_h^T), so a step reads M (B, D, H S), c (B, 1, H S) and
+        V' (B, H S, D) instead of the q and output projections' D x D weights each (the same
+        function; the sum runs in another order). Inference only: no attention dropout.
+        """
+        k, v = self.context_kv(context)  # (B, H, S, d)
+        b, h, _, d = k.shape
+        dim = h * d
+        scale = 1.0 / math.sqrt(d)
+        m = torch.einsum("hdD,bhsd->bDhs", self.q.weight.view(h, d, dim), k).reshape(b, dim, -1) * scale
+        c = torch.einsum("hd,bhsd->bhs", self.q.bias.view(h, d), k).reshape(b, 1, -1) * scale
+        vp = torch.einsum("bhsd,Dhd->bhsD", v, self.proj.weight.view(dim, h, d)).reshape(b, -1, dim)
+        return m, c, vp
+
+    def attend_folded(self, x: torch.Tensor, m: torch.Tensor, c: torch.Tensor, vp: torch.Tensor) -> torch.Tensor:
+        """Cross-attention of x (B, L, D) to a context folded by `fold_context` -> (B, L, D)."""
+        b, n, _ = x.shape
+        scores = torch.baddbmm(c, x, m).view(b, n, self.n_heads, -1)  # (B, L, H, S)
+        if self.causal:  # SDPA's is_causal with L != S: query i sees keys 0 .. i (top-left)
+            s = scores.shape[-1]
+            keep = torch.ones(n, s, dtype=torch.bool, device=x.device).tril()
+            scores = scores.masked_fill(~keep[None, :, None, :], float("-inf"))
+        return self.drop(torch.bmm(scores.softmax(-1).reshape(b, n, -1), vp))
 
     def _attend_heads(self, x: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """SDPA over heads, merged back to x's shape, projected (B, L, D)."""
@@ -157,7 +186,7 @@ class DecoderBlock(nn.Module):
         self, x: torch.Tensor, context: torch.Tensor, cond: torch.Tensor | None = None
     ) -> torch.Tensor:
         """x (B, T, D), context (B, N, D), cond (B, D) noise embedding (adaLN only) -> (B, T, D)."""
-        return self.forward_prepared(x, self.cross_attn.context_kv(context), self.modulations(cond))
+        return self._run(x, lambda y: self.cross_attn(y, context), self.modulations(cond))
 
     def modulations(self, cond: torch.Tensor | None) -> tuple[torch.Tensor, ...] | None:
         """adaLN shift, scale and gate pairs (6 x (B, 1, D)) of a noise embedding cond (B, D)."""
@@ -166,16 +195,24 @@ class DecoderBlock(nn.Module):
         return self.adaln(cond)[:, None].chunk(6, dim=-1)
 
     def forward_prepared(
-        self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], mods: tuple[torch.Tensor, ...] | None
+        self, x: torch.Tensor, folded: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+        mods: tuple[torch.Tensor, ...] | None,
     ) -> torch.Tensor:
-        """`forward` with the context's keys/values and the adaLN modulations already computed."""
+        """`forward` with the context folded into the cross-attention (Attention.fold_context)
+        and the adaLN modulations already computed."""
+        return self._run(x, lambda y: self.cross_attn.attend_folded(y, *folded), mods)
+
+    def _run(
+        self, x: torch.Tensor, cross: Callable[[torch.Tensor], torch.Tensor], mods: tuple[torch.Tensor, ...] | None
+    ) -> torch.Tensor:
+        """The block around its cross-attention `cross` (B, T, D) -> (B, T, D)."""
         if mods is None:
             x = x + self.self_attn(self.ln1(x))
-            x = x + self.cross_attn.attend(self.ln2(x), *kv)
+            x = x + cross(self.ln2(x))
             return x + self.mlp(self.ln3(x))
         sh1, sc1, g1, sh2, sc2, g2 = mods
         x = x + g1 * self.self_attn(modulate(self.ln1(x), sh1, sc1, self.modulation))
-        x = x + self.cross_attn.attend(self.ln2(x), *kv)
+        x = x + cross(self.ln2(x))
         return x + g2 * self.mlp(modulate(self.ln3(x), sh2, sc2, self.modulation))
 
 
@@ -318,27 +355,27 @@ class MDTTransformer(nn.Module):
 
     def prepare_decoding(
         self, context: torch.Tensor, c_noise: torch.Tensor
-    ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], list[tuple[torch.Tensor, ...]]]:
+    ) -> tuple[list[tuple[torch.Tensor, ...]], list[tuple[torch.Tensor, ...]]]:
         """The decoder's work that depends on the context or on sigma alone, done once per chunk.
 
         context (B, N, D) is fixed over a chunk; c_noise (n,) are the schedule's n noise levels,
-        the same for every row. Returns each block's cross-attention keys/values (2 x (B, H, N,
-        D / H)) and adaLN modulations (6 x (n, 1, D)): one pass over those weights per chunk
-        instead of one per denoising step, same values (`decode_step` uses them).
+        the same for every row. Returns each block's cross-attention folded with its context
+        (Attention.fold_context) and adaLN modulations (6 x (n, 1, D)): one pass over those
+        weights per chunk instead of one per denoising step (`decode_step` uses them).
         """
         if self.encoder_needs_noise:
             raise ValueError("noise_conditioning='token': the context depends on sigma; use decode()")
-        kvs = [blk.cross_attn.context_kv(context) for blk in self.decoder]
+        folded = [blk.cross_attn.fold_context(context) for blk in self.decoder]
         cond = self.noise_embedding(c_noise)  # (n, D)
-        return kvs, [blk.modulations(cond) for blk in self.decoder]
+        return folded, [blk.modulations(cond) for blk in self.decoder]
 
     def decode_step(
-        self, x_in: torch.Tensor, kvs: list[tuple[torch.Tensor, torch.Tensor]], mods: list[tuple[torch.Tensor, ...]]
+        self, x_in: torch.Tensor, folded: list[tuple[torch.Tensor, ...]], mods: list[tuple[torch.Tensor, ...]]
     ) -> torch.Tensor:
-        """`decode` from `prepare_decoding`'s keys/values and one level's modulations (6 x (1, 1, D))."""
+        """`decode` from `prepare_decoding`'s folded contexts and one level's modulations (6 x (1, 1, D))."""
         h = self._embed_actions(x_in)
-        for blk, kv, m in zip(self.decoder, kvs, mods, strict=True):
-            h = blk.forward_prepared(h, kv, m)
+        for blk, f, m in zip(self.decoder, folded, mods, strict=True):
+            h = blk.forward_prepared(h, f, m)
         return self.action_out(self.dec_ln(h))
 
 

@@ -24,14 +24,19 @@ def to_train_batch(stacked: dict[str, Any], with_lang: bool) -> TrainBatch:
     def t(name: str) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(stacked[name]))
 
+    def opt(name: str) -> torch.Tensor | None:  # cached frozen-encoder outputs, when attached
+        return t(name) if name in stacked else None
+
     return TrainBatch(
         obs=Observation(rgb_static=t(keys.RGB_STATIC), rgb_gripper=t(keys.RGB_GRIPPER),
-                        robot_obs=t(keys.ROBOT_OBS).float()),
+                        robot_obs=t(keys.ROBOT_OBS).float(),
+                        frozen_static=opt(keys.RGB_STATIC_EMBEDDING), frozen_gripper=opt(keys.RGB_GRIPPER_EMBEDDING)),
         actions=t(keys.ACTIONS).float(),
         goal_rgb_static=t(keys.GOAL_RGB_STATIC),
         future_rgb_static=t(keys.FUTURE_RGB_STATIC),
         future_rgb_gripper=t(keys.FUTURE_RGB_GRIPPER),
         lang=list(stacked[keys.LANG_TEXT]) if with_lang else None,
+        goal_embedding=opt(keys.GOAL_EMBEDDING),
     )
 
 
@@ -54,7 +59,11 @@ class StepBatches(torch.utils.data.IterableDataset):
         self.max_steps = max_steps
 
     def __iter__(self):
-        for step in range(self.start_step, self.max_steps):
+        # with n DataLoader workers, worker i makes steps i, i + n, ...; the DataLoader takes
+        # the workers' batches round-robin, so the steps still arrive in order, each once
+        info = torch.utils.data.get_worker_info()
+        wid, n = (0, 1) if info is None else (info.id, info.num_workers)
+        for step in range(self.start_step + wid, self.max_steps, n):
             yield to_play_batch(self.sampler.batch(step))
 
 
@@ -85,6 +94,14 @@ class NonFiniteError(RuntimeError):
             f"step {step}: non-finite {shown}; training stopped before applying this step, so "
             "no checkpoint holds it (the last one written is the last good state). Look for NaN "
             "or huge values in the data this step read, or lower train.lr")
+
+
+def adamw_impl(params: list[torch.Tensor], fused: bool) -> dict[str, bool]:
+    """AdamW's implementation: fused (one kernel over all parameters; CPU and CUDA) when asked
+    and every parameter lives there, else torch's default (foreach)."""
+    if fused and params and all(p.device.type in ("cpu", "cuda") for p in params):
+        return {"fused": True}
+    return {}
 
 
 class PolicyModule(L.LightningModule):
@@ -147,7 +164,8 @@ class PolicyModule(L.LightningModule):
         """AdamW over all parameters with warm-up + cosine schedule, stepped per step."""
         cfg = self.train_cfg
         params = [p for p in self.policy.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
+        opt = torch.optim.AdamW(params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay,
+                                **adamw_impl(params, getattr(cfg, "fused_adamw", False)))
         sched = torch.optim.lr_scheduler.LambdaLR(
             opt,
             lambda step: lr_factor(

@@ -145,6 +145,7 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: Metri
         from platform.data.lang_embeddings import shipped_lang_embeddings
 
         policy.set_lang_embeddings(*shipped_lang_embeddings(dataset))  # kept in the checkpoint
+    _attach_frozen_caches(cfg, policy, sampler)
     module = PolicyModule(policy, cfg.train, cfg.seed)
 
     ckpt_path, start_step = None, 0
@@ -160,9 +161,7 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: Metri
         return last
 
     loader = torch.utils.data.DataLoader(
-        StepBatches(sampler, start_step, cfg.train.max_steps),
-        batch_size=None,
-        num_workers=cfg.train.num_workers,
+        StepBatches(sampler, start_step, cfg.train.max_steps), batch_size=None, **_loader_options(cfg),
     )
     trainer = L.Trainer(
         max_steps=cfg.train.max_steps,
@@ -188,6 +187,33 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: Metri
     final = latest_checkpoint(run_dir / "checkpoints")
     assert final is not None
     return final
+
+
+def _loader_options(cfg: ExperimentConfig) -> dict:
+    """DataLoader workers, prefetch and pinned memory: on a GPU, batches are made ahead in
+    worker processes and page-locked (train.gpu_num_workers, prefetch_factor, pin_memory)."""
+    import torch
+
+    tc = cfg.train
+    gpu = torch.cuda.is_available() and tc.accelerator in ("auto", "gpu", "cuda")
+    workers = tc.num_workers or (tc.gpu_num_workers if gpu else 0)
+    opts: dict = {"num_workers": workers, "pin_memory": tc.pin_memory == "on" or (tc.pin_memory == "auto" and gpu)}
+    if workers > 0:
+        opts["prefetch_factor"] = tc.prefetch_factor
+    return opts
+
+
+def _attach_frozen_caches(cfg: ExperimentConfig, policy, sampler) -> None:
+    """Frozen encoders' outputs per dataset frame, built once and read with every batch
+    (model.encoder.goal_cache, model.token_encoder.obs_cache; platform/frozen.py)."""
+    import torch
+
+    from platform.frozen import attach_frozen_caches
+
+    gpu = torch.cuda.is_available() and cfg.train.accelerator in ("auto", "gpu", "cuda")
+    cached = attach_frozen_caches(policy, sampler, device="cuda" if gpu else "cpu")
+    if cached:
+        print(f"[train] frozen-encoder outputs read from caches: {', '.join(cached)}", flush=True)
 
 
 def run_experiment(

@@ -15,6 +15,7 @@ the noise token last, so token i < N means the same thing in every variant.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -63,14 +64,55 @@ class Attention(nn.Module):
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
         """x (B, L, D), context (B, S, D) for cross-attention -> (B, L, D)."""
         if self.cross:
-            q = self.q(x)
-            k, v = self.kv(context).chunk(2, dim=-1)
-        else:
-            q, k, v = self.qkv(x).chunk(3, dim=-1)
+            return self.attend(x, *self.context_kv(context))
+        q, k, v = self.qkv(x).chunk(3, dim=-1)
+        return self._attend_heads(x, self._heads(q), self._heads(k), self._heads(v))
+
+    def context_kv(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cross-attention keys and values of a context (B, S, D) -> 2 x (B, H, S, D / H).
+
+        A sampler's context is fixed over its steps, so the fast path computes them once per chunk.
+        """
+        k, v = self.kv(context).chunk(2, dim=-1)
+        return self._heads(k), self._heads(v)
+
+    def attend(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """Cross-attention of queries x (B, L, D) to precomputed heads k, v (B, H, S, D / H)."""
+        return self._attend_heads(x, self._heads(self.q(x)), k, v)
+
+    def fold_context(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Cross-attention to a fixed context (B, S, D) with the query projection folded into the
+        keys and the output projection into the values, once per chunk.
+
+        Per head h: scores = (x Wq_h^T + bq_h) k_h^T / sqrt(d) = x M_h + c_h and out =
+        sum_h A_h (v_h Wp_h^T), so a step reads M (B, D, H S), c (B, 1, H S) and
+        V' (B, H S, D) instead of the q and output projections' D x D weights each (the same
+        function; the sum runs in another order). Inference only: no attention dropout.
+        """
+        k, v = self.context_kv(context)  # (B, H, S, d)
+        b, h, _, d = k.shape
+        dim = h * d
+        scale = 1.0 / math.sqrt(d)
+        m = torch.einsum("hdD,bhsd->bDhs", self.q.weight.view(h, d, dim), k).reshape(b, dim, -1) * scale
+        c = torch.einsum("hd,bhsd->bhs", self.q.bias.view(h, d), k).reshape(b, 1, -1) * scale
+        vp = torch.einsum("bhsd,Dhd->bhsD", v, self.proj.weight.view(dim, h, d)).reshape(b, -1, dim)
+        return m, c, vp
+
+    def attend_folded(self, x: torch.Tensor, m: torch.Tensor, c: torch.Tensor, vp: torch.Tensor) -> torch.Tensor:
+        """Cross-attention of x (B, L, D) to a context folded by `fold_context` -> (B, L, D)."""
+        b, n, _ = x.shape
+        scores = torch.baddbmm(c, x, m).view(b, n, self.n_heads, -1)  # (B, L, H, S)
+        if self.causal:  # SDPA's is_causal with L != S: query i sees keys 0 .. i (top-left)
+            s = scores.shape[-1]
+            keep = torch.ones(n, s, dtype=torch.bool, device=x.device).tril()
+            scores = scores.masked_fill(~keep[None, :, None, :], float("-inf"))
+        return self.drop(torch.bmm(scores.softmax(-1).reshape(b, n, -1), vp))
+
+    def _attend_heads(self, x: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """SDPA over heads, merged back to x's shape, projected (B, L, D)."""
         # is_causal with L != S is SDPA's top-left-aligned mask: the authors' cross-attn quirk
         y = F.scaled_dot_product_attention(
-            self._heads(q), self._heads(k), self._heads(v),
-            dropout_p=self.attn_dropout if self.training else 0.0, is_causal=self.causal,
+            q, k, v, dropout_p=self.attn_dropout if self.training else 0.0, is_causal=self.causal,
         )
         y = y.transpose(1, 2).reshape(x.shape)
         return self.drop(self.proj(y))
@@ -144,13 +186,33 @@ class DecoderBlock(nn.Module):
         self, x: torch.Tensor, context: torch.Tensor, cond: torch.Tensor | None = None
     ) -> torch.Tensor:
         """x (B, T, D), context (B, N, D), cond (B, D) noise embedding (adaLN only) -> (B, T, D)."""
+        return self._run(x, lambda y: self.cross_attn(y, context), self.modulations(cond))
+
+    def modulations(self, cond: torch.Tensor | None) -> tuple[torch.Tensor, ...] | None:
+        """adaLN shift, scale and gate pairs (6 x (B, 1, D)) of a noise embedding cond (B, D)."""
         if self.adaln is None:
+            return None
+        return self.adaln(cond)[:, None].chunk(6, dim=-1)
+
+    def forward_prepared(
+        self, x: torch.Tensor, folded: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+        mods: tuple[torch.Tensor, ...] | None,
+    ) -> torch.Tensor:
+        """`forward` with the context folded into the cross-attention (Attention.fold_context)
+        and the adaLN modulations already computed."""
+        return self._run(x, lambda y: self.cross_attn.attend_folded(y, *folded), mods)
+
+    def _run(
+        self, x: torch.Tensor, cross: Callable[[torch.Tensor], torch.Tensor], mods: tuple[torch.Tensor, ...] | None
+    ) -> torch.Tensor:
+        """The block around its cross-attention `cross` (B, T, D) -> (B, T, D)."""
+        if mods is None:
             x = x + self.self_attn(self.ln1(x))
-            x = x + self.cross_attn(self.ln2(x), context)
+            x = x + cross(self.ln2(x))
             return x + self.mlp(self.ln3(x))
-        sh1, sc1, g1, sh2, sc2, g2 = self.adaln(cond)[:, None].chunk(6, dim=-1)
+        sh1, sc1, g1, sh2, sc2, g2 = mods
         x = x + g1 * self.self_attn(modulate(self.ln1(x), sh1, sc1, self.modulation))
-        x = x + self.cross_attn(self.ln2(x), context)
+        x = x + cross(self.ln2(x))
         return x + g2 * self.mlp(modulate(self.ln3(x), sh2, sc2, self.modulation))
 
 
@@ -279,12 +341,41 @@ class MDTTransformer(nn.Module):
         With noise_conditioning="token" the noise is already in `context` and c_noise is unused.
         """
         cond = self.noise_embedding(c_noise) if self.noise_conditioning == "adaln" else None
+        h = self._embed_actions(x_in)
+        for blk in self.decoder:
+            h = blk(h, context, cond)
+        return self.action_out(self.dec_ln(h))
+
+    def _embed_actions(self, x_in: torch.Tensor) -> torch.Tensor:
+        """Scaled noisy actions (B, T, A) -> decoder input tokens (B, T, D)."""
         h = self.action_in(x_in)
         if self.action_pos is not None:
             h = h + self.action_pos[:, : h.shape[1]]
-        h = self.dec_drop(h)
-        for blk in self.decoder:
-            h = blk(h, context, cond)
+        return self.dec_drop(h)
+
+    def prepare_decoding(
+        self, context: torch.Tensor, c_noise: torch.Tensor
+    ) -> tuple[list[tuple[torch.Tensor, ...]], list[tuple[torch.Tensor, ...]]]:
+        """The decoder's work that depends on the context or on sigma alone, done once per chunk.
+
+        context (B, N, D) is fixed over a chunk; c_noise (n,) are the schedule's n noise levels,
+        the same for every row. Returns each block's cross-attention folded with its context
+        (Attention.fold_context) and adaLN modulations (6 x (n, 1, D)): one pass over those
+        weights per chunk instead of one per denoising step (`decode_step` uses them).
+        """
+        if self.encoder_needs_noise:
+            raise ValueError("noise_conditioning='token': the context depends on sigma; use decode()")
+        folded = [blk.cross_attn.fold_context(context) for blk in self.decoder]
+        cond = self.noise_embedding(c_noise)  # (n, D)
+        return folded, [blk.modulations(cond) for blk in self.decoder]
+
+    def decode_step(
+        self, x_in: torch.Tensor, folded: list[tuple[torch.Tensor, ...]], mods: list[tuple[torch.Tensor, ...]]
+    ) -> torch.Tensor:
+        """`decode` from `prepare_decoding`'s folded contexts and one level's modulations (6 x (1, 1, D))."""
+        h = self._embed_actions(x_in)
+        for blk, f, m in zip(self.decoder, folded, mods, strict=True):
+            h = blk.forward_prepared(h, f, m)
         return self.action_out(self.dec_ln(h))
 
 

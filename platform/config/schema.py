@@ -72,6 +72,14 @@ class TrainConfig:
     log_every: int = 25
     num_threads: int = 0  # torch threads; 0: leave torch's default
     num_workers: int = 0  # DataLoader workers; sampling from memmaps is cheap
+    # on a GPU: DataLoader workers preparing batches ahead (each keeps prefetch_factor ready)
+    # and page-locked batches, so host-to-device copies overlap the step (num_workers > 0 wins)
+    gpu_num_workers: int = 2
+    prefetch_factor: int = 2
+    pin_memory: str = "auto"  # auto: on when training on a GPU; on; off
+    # AdamW as one fused kernel (CPU and CUDA): same update, about 2x faster on 88 M parameters
+    # on a CPU (benchmarks/perf_targets.py --switches); false: torch's default implementation
+    fused_adamw: bool = True
     accelerator: str = "auto"
     precision: str = "32-true"
     grad_clip: float = 1.0
@@ -109,6 +117,11 @@ class TrainConfig:
         ):
             if not (ok and math.isfinite(getattr(self, name))):
                 raise ValueError(f"{name} {why}, got {getattr(self, name)}")
+        if self.pin_memory not in ("auto", "on", "off"):
+            raise ValueError(f"pin_memory must be 'auto', 'on' or 'off', got {self.pin_memory!r}")
+        if self.gpu_num_workers < 0 or self.prefetch_factor < 1:
+            raise ValueError(f"need gpu_num_workers >= 0 and prefetch_factor >= 1, got "
+                             f"{self.gpu_num_workers}, {self.prefetch_factor}")
 
 
 @dataclass
@@ -119,7 +132,10 @@ class EvalConfig(Extensible):
     chain_length: int = 5
     max_steps_per_task: int = 360  # CALVIN's EP_LEN
     execute_steps: int = 10  # actions of each predicted chunk run open-loop (authors' code)
-    num_workers: int = 2  # Ray actors, one environment each
+    num_workers: int = 2  # Ray actors
+    # environments per actor: the policy steps all num_workers x envs_per_worker environments
+    # with one batched forward per round (platform/eval/multi_env.py); 1 = one env per actor
+    envs_per_worker: int = 1
     worker_cpus: float = 0.0  # CPUs each actor reserves; 0 lets actors share a trial's cores
     instructions: str = "val"  # val: CALVIN's held-out sentence per task; train: a training one
     seed: int = 0
@@ -149,7 +165,7 @@ class EvalConfig(Extensible):
         for name in ("num_chains", "chain_length", "max_steps_per_task", "execute_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("num_workers", "worker_threads", "inference_threads"):
+        for name in ("num_workers", "worker_threads", "inference_threads", "envs_per_worker"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.worker_cpus >= 0.0:

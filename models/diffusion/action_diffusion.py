@@ -19,21 +19,28 @@ from models.diffusion.config import DiffusionConfig
 from models.diffusion.edm import NetFn, edm_denoise, edm_loss
 from models.diffusion.noise import sample_log_logistic
 from models.diffusion.sampling import make_sigmas, sample
+from models.sharding import per_sample
 
 
 def training_sigmas(cfg: DiffusionConfig, n: int, device: torch.device | str | None = None) -> torch.Tensor:
     """n training noise levels (n,) from the truncated log-logistic density of cfg."""
-    # loc = ln(sigma_data) (authors' loglogistic density)
-    return sample_log_logistic(
-        n, math.log(cfg.sigma_data), cfg.density_scale, cfg.sigma_min, cfg.sigma_max, device=device
-    )
+    # loc = ln(sigma_data) (authors' loglogistic density); drawn on the CPU in float64
+    return per_sample(lambda k, gen: sample_log_logistic(
+        k, math.log(cfg.sigma_data), cfg.density_scale, cfg.sigma_min, cfg.sigma_max, device=device,
+        generator=gen), n, "cpu")
 
 
 def score_matching_loss(
     cfg: DiffusionConfig, net: NetFn, actions: torch.Tensor, sigma: torch.Tensor
 ) -> torch.Tensor:
     """Per-sample EDM loss (B,) of net on clean actions (B, T, A) noised to sigma (B,)."""
-    return edm_loss(net, actions, sigma, torch.randn_like(actions), cfg.sigma_data, reduction="none")
+    def noise(k: int, gen: torch.Generator | None) -> torch.Tensor:
+        if gen is None:  # one process: exactly the draw of torch's global generator
+            return torch.randn_like(actions)
+        return torch.randn((k, *actions.shape[1:]), generator=gen, device=actions.device, dtype=actions.dtype)
+
+    return edm_loss(net, actions, sigma, per_sample(noise, actions.shape[0], actions.device),
+                    cfg.sigma_data, reduction="none")
 
 
 def sampling_sigmas(cfg: DiffusionConfig, device: torch.device | str | None = None) -> torch.Tensor:

@@ -9,6 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from models.sharding import per_sample
+
 # CLIP normalisation, as the authors' CALVIN transforms apply to every camera image
 IMAGE_MEAN = (0.48145466, 0.4578275, 0.40821073)
 IMAGE_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -46,7 +48,7 @@ def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
     b, _, h, w = images.shape
     # replicate-pad is ~4x faster on contiguous NCHW than on channels-last memory
     padded = F.pad(images.contiguous(), (pad, pad, pad, pad), mode="replicate")
-    offsets = torch.randint(0, 2 * pad + 1, (b, 2)).tolist()
+    offsets = per_sample(lambda k, gen: torch.randint(0, 2 * pad + 1, (k, 2), generator=gen), b).tolist()
     # per-image slicing is several times faster on CPU than one gather with index tensors
     return torch.stack([padded[i, :, y : y + h, x : x + w] for i, (y, x) in enumerate(offsets)])
 

@@ -13,6 +13,7 @@ from models.encoders.resnet import preprocess_images
 from models.mdt.config import MGFConfig
 from models.mdt.transformer import Block
 from models.policy import TrainBatch, part_means
+from models.sharding import per_sample
 
 
 def patchify(images: torch.Tensor, patch: int) -> torch.Tensor:
@@ -104,7 +105,8 @@ class MGFHead(nn.Module):
     def random_mask(self, b: int, device: torch.device) -> torch.Tensor:
         """(B, P) bool, True = masked; exactly round(P * mask_ratio) per sample (at least 1)."""
         n_mask = max(1, min(self.n_patches, round(self.n_patches * self.mask_ratio)))
-        ranks = torch.rand(b, self.n_patches, device=device).argsort(dim=1).argsort(dim=1)
+        u = per_sample(lambda k, gen: torch.rand(k, self.n_patches, device=device, generator=gen), b, device)
+        ranks = u.argsort(dim=1).argsort(dim=1)
         return ranks < n_mask
 
     def reconstruct(

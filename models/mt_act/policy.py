@@ -31,6 +31,7 @@ from models.policy import (
     cat_observations,
     part_means,
 )
+from models.sharding import per_sample
 
 
 class MTACTPolicy(CameraProprioPolicy):
@@ -114,7 +115,10 @@ class MTACTPolicy(CameraProprioPolicy):
         actions = torch.cat([p.actions for p in parts]).to(device, torch.float32)
 
         mu, logvar = self.cvae(actions, proprio)
-        z = mu + torch.exp(0.5 * logvar) * torch.randn_like(mu)  # reparameterisation
+        eps = per_sample(lambda k, gen: torch.randn_like(mu) if gen is None else
+                         torch.randn((k, *mu.shape[1:]), generator=gen, device=mu.device, dtype=mu.dtype),
+                         mu.shape[0], mu.device)
+        z = mu + torch.exp(0.5 * logvar) * eps  # reparameterisation
         memory = self._encode(z, torch.cat(goals), state_tok)
         pred = self.transformer.decode(memory)
         l1 = (pred - actions).abs().flatten(1).mean(1)  # (n,)

@@ -140,6 +140,10 @@ class CLAConfig:
     # paper Tab. hyperparameters "Single Token 1": encoder output token 1 = static camera
     token_index: int = 1
     init_temperature: float = 0.07
+    # data-parallel training: gather the embeddings of every rank before the loss, so the
+    # InfoNCE sees the global batch's negatives (authors' use_distributed_clip); no effect on
+    # one process
+    distributed_negatives: bool = True
 
     def __post_init__(self) -> None:
         check_at_least(self, "cla", ("weight", "token_index"), 0)

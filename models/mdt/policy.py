@@ -62,7 +62,8 @@ class MDTPolicy(CameraProprioPolicy):
             noise_conditioning=t.noise_conditioning, architecture=t.architecture,
         )
         self.mgf = build_mgf_head(t.dim, cfg.mgf)
-        self.cla = CLAHead(cfg.cla.init_temperature) if cfg.cla.enabled else None
+        self.cla = (CLAHead(cfg.cla.init_temperature, cfg.cla.distributed_negatives)
+                    if cfg.cla.enabled else None)
 
     def _build_obs_encoders(self) -> None:
         """One trainable ResNet-18 per camera (MDT); MDT-V overrides (frozen encoder + Perceiver)."""

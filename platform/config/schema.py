@@ -70,8 +70,20 @@ class TrainConfig:
     ema_power: float = 2.0 / 3.0  # decay warm-up 1 - (1 + step)^-power (authors' code)
     checkpoint_every: int = 250
     log_every: int = 25
-    num_threads: int = 0  # torch threads; 0: leave torch's default
-    num_workers: int = 0  # DataLoader workers; sampling from memmaps is cheap
+    num_threads: int = 0  # torch threads (of each training worker); 0: leave torch's default
+    # DataLoader worker processes (of each training worker); sampling from memmaps is cheap.
+    # Before Ray Train this was `train.num_workers` (see migrate_train_section)
+    loader_workers: int = 0
+    # data-parallel training on Ray Train (platform/train_ray.py): 1 trains in this process as
+    # always; N > 1 runs N workers (one TorchTrainer gang, DDP) on this machine's local Ray or
+    # the cluster of --ray-address, each taking 1/N of every step's global batch, so
+    # batch_vis and batch_lang must divide by N (platform/data/batching.py: shard_rows)
+    num_workers: int = 1
+    use_gpu: bool = False  # Ray Train workers: one GPU each (NCCL); False: CPU workers (gloo)
+    # Ray resources each worker reserves, e.g. {CPU: 8, GPU: 1}; {}: 1 CPU (and 1 GPU with use_gpu)
+    resources_per_worker: dict[str, float] = field(default_factory=dict)
+    strategy: str = "ddp"  # the only one: DistributedDataParallel (ray.train.lightning.RayDDPStrategy)
+    max_failures: int = 2  # a dead worker restarts the gang from the last checkpoint this often
     accelerator: str = "auto"
     precision: str = "32-true"
     grad_clip: float = 1.0
@@ -105,10 +117,19 @@ class TrainConfig:
             ("final_lr_factor", 0.0 <= self.final_lr_factor <= 1.0, "must be in [0, 1]"),
             ("ema_power", self.ema_power > 0.0, "must be > 0"),
             ("num_threads", self.num_threads >= 0, "must be >= 0 (0: torch's default)"),
-            ("num_workers", self.num_workers >= 0, "must be >= 0"),
+            ("loader_workers", self.loader_workers >= 0, "must be >= 0"),
+            ("num_workers", self.num_workers >= 1, "must be >= 1 (1: train in this process)"),
+            ("max_failures", self.max_failures >= -1, "must be >= -1 (-1: restart without limit)"),
         ):
             if not (ok and math.isfinite(getattr(self, name))):
                 raise ValueError(f"{name} {why}, got {getattr(self, name)}")
+        if self.strategy != "ddp":
+            raise ValueError(f"strategy must be 'ddp', got {self.strategy!r}")
+        bad = {k: v for k, v in self.resources_per_worker.items()
+               if not isinstance(k, str) or isinstance(v, bool) or not isinstance(v, int | float)
+               or not (math.isfinite(v) and v >= 0)}
+        if bad:
+            raise ValueError(f"resources_per_worker must map resource names to numbers >= 0, got {bad}")
 
 
 @dataclass
@@ -222,9 +243,39 @@ def _policy_spec(name: str, source: str) -> Any:
     return REGISTRY[name]
 
 
+# TrainConfig's keys before Ray Train: a resolved config.yaml written then (every checkpoint
+# and sweep plan of that time) holds all of them, and its num_workers counted DataLoader workers
+_PRE_RAY_TRAIN_KEYS = frozenset({
+    "max_steps", "batch_vis", "batch_lang", "lr", "betas", "weight_decay", "warmup_steps",
+    "warmup_start_factor", "final_lr_factor", "ema_decay", "ema_power", "checkpoint_every",
+    "log_every", "num_threads", "num_workers", "accelerator", "precision", "grad_clip"})
+_RAY_TRAIN_KEYS = frozenset({"loader_workers", "use_gpu", "resources_per_worker", "strategy", "max_failures"})
+
+
+def migrate_train_section(data: dict, source: str) -> dict:
+    """`train.num_workers` used to count DataLoader workers. A resolved config of that time (it
+    holds every TrainConfig key of then and none added since) keeps meaning what it meant: its
+    value moves to `train.loader_workers` and training stays in one process. Elsewhere a 0 --
+    the old default, impossible for the Ray Train worker count -- is a ConfigError naming the
+    new key."""
+    train = data.get("train")
+    if not isinstance(train, dict) or "num_workers" not in train:
+        return data
+    if _PRE_RAY_TRAIN_KEYS <= set(train) and not _RAY_TRAIN_KEYS & set(train):
+        rest = {k: v for k, v in train.items() if k != "num_workers"}
+        return {**data, "train": {**rest, "loader_workers": train["num_workers"], "num_workers": 1}}
+    if train["num_workers"] == 0:
+        raise ConfigError(
+            f"{source}: key 'train.num_workers' is now the number of Ray Train workers (>= 1; 1 "
+            "trains in this process); the DataLoader worker count it used to be is "
+            f"'train.loader_workers' (set train.loader_workers={train['num_workers']} instead)")
+    return data
+
+
 def build_config(layers: list[Layer]) -> ExperimentConfig:
     """Build an ExperimentConfig from (source, nested dict) layers applied in order."""
     origins: dict[str, str] = {}
+    layers = [(source, migrate_train_section(data, source)) for source, data in layers]
     cfg = ExperimentConfig()
     # `policy` and `model_preset` decide the type and start of `model`: read them first.
     policy, preset, preset_src = cfg.policy, cfg.model_preset, "defaults"
@@ -247,6 +298,15 @@ def build_config(layers: list[Layer]) -> ExperimentConfig:
         if model_updates is not None:
             cfg.model = merge(cfg.model, model_updates, source, "model.", origins)
         cfg = merge(cfg, data, source, "", origins)
+    # checked on the final values: layers may set the batch and the worker count in any order
+    tc = cfg.train
+    for name in ("batch_vis", "batch_lang"):  # every rank takes an equal slice of the batch
+        if getattr(tc, name) % tc.num_workers:
+            raise ConfigError(
+                f"{origins.get('train.num_workers', 'defaults')}: invalid value for 'train.num_workers': "
+                f"train.{name} ({getattr(tc, name)}, from {origins.get('train.' + name, 'defaults')}) "
+                f"must divide by train.num_workers ({tc.num_workers}): each worker takes an equal "
+                "slice of every step's batch")
     return cfg
 
 

@@ -2,6 +2,14 @@
 
 The batch of step s depends only on (seed, s) (`np.random.default_rng([seed, s])`), so a run
 resumed at step s sees exactly the data it would have seen, whatever the worker count.
+
+Data-parallel training (`train.num_workers` = N > 1): every rank draws the same global batch of
+step s and keeps its slice, `shard_rows(batch, rank, N)`: rows [rank * B / N, (rank + 1) * B / N)
+of the vis batch and of the lang batch alike, so the N ranks together hold exactly the windows
+(and goals) of one process at batch B. B must divide by N (the config refuses anything else:
+a remainder would weight the samples of a smaller slice more in the averaged gradient).
+Each rank reads the whole global batch before slicing -- its goal offsets are drawn from the
+step's generator over the whole batch, so a rank cannot draw its own part alone.
 """
 
 from __future__ import annotations
@@ -47,3 +55,23 @@ class PlayBatchSampler:
             starts = rng.integers(lo, hi + 1)  # inclusive start range of each annotation
             lang = ds.sample_batch(starts, rng, lang_indices=ann)
         return {"vis": vis, "lang": lang}
+
+
+def shard_rows(stacked: dict | None, rank: int, world: int) -> dict | None:
+    """Rank `rank`'s slice of a stacked batch (every array and list cut along its first axis):
+    rows [rank * B / world, (rank + 1) * B / world). B must divide by `world`."""
+    if stacked is None or world == 1:
+        return stacked
+    sizes = {len(v) for v in stacked.values()}
+    if len(sizes) != 1:
+        raise ValueError(f"a stacked batch has one size along its first axis, got {sorted(sizes)}")
+    (total,) = sizes
+    if total % world:
+        raise ValueError(f"a batch of {total} rows cannot be split evenly over {world} workers")
+    n = total // world
+    return {k: v[rank * n:(rank + 1) * n] for k, v in stacked.items()}
+
+
+def shard_batch(batch: dict, rank: int, world: int) -> dict:
+    """`PlayBatchSampler.batch(step)` -> rank `rank`'s slice of its vis and lang batches."""
+    return {"vis": shard_rows(batch["vis"], rank, world), "lang": shard_rows(batch.get("lang"), rank, world)}

@@ -105,12 +105,17 @@ class PolicyModule(L.LightningModule):
     def training_step(self, batch: PlayBatch, batch_idx: int) -> torch.Tensor:
         """One optimisation step of the policy's own loss."""
         loss, metrics = self.policy.compute_loss(batch)
-        self.last_metrics = {f"train/{k}": float(v) for k, v in metrics.items()}
+        self.last_metrics = {f"train/{k}": float(v) for k, v in self.reduce_metrics(metrics).items()}
         self.last_metrics["train/lr"] = float(self.optimizers().param_groups[0]["lr"])
         bad = [k for k, v in self.last_metrics.items() if not math.isfinite(v)]
         if bad or not bool(torch.isfinite(loss.detach())):
             raise NonFiniteError(self.global_step + 1, bad or ["train/loss"], self.last_metrics)
         return loss
+
+    def reduce_metrics(self, metrics: dict[str, float]) -> dict[str, float]:
+        """The step's metrics as logged; one process logs its own (data-parallel training
+        averages them over the ranks, platform/ddp.py)."""
+        return metrics
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
         """Refuse a non-finite gradient (before clipping, which would spread it over every

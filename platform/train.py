@@ -53,10 +53,13 @@ def init_weights_from(policy, source: str, which: str = "ema") -> Path:
     return ckpt
 
 
-def _make_callback(cfg, run_dir: Path, config_yaml: str, stats: dict, on_metrics: MetricsFn | None):
+def _make_callback(cfg, run_dir: Path, config_yaml: str, stats: dict, on_metrics: MetricsFn | None,
+                   write=None):
     import lightning as L
 
     from platform.checkpoint import write_checkpoint
+
+    write = write or write_checkpoint  # data-parallel ranks: platform.ddp.RankContext.write_checkpoint
 
     class RunCallback(L.Callback):
         """Progress lines, metrics to the tracker and atomic checkpoints."""
@@ -71,7 +74,7 @@ def _make_callback(cfg, run_dir: Path, config_yaml: str, stats: dict, on_metrics
 
         def save(self, trainer, module) -> None:
             step = trainer.global_step
-            write_checkpoint(
+            write(
                 run_dir / "checkpoints", step,
                 {**module.export_weights(), "policy": cfg.policy, "model_preset": cfg.model_preset},
                 config_yaml, stats, trainer_save=lambda p: trainer.save_checkpoint(p),
@@ -87,11 +90,12 @@ def _make_callback(cfg, run_dir: Path, config_yaml: str, stats: dict, on_metrics
                 metrics["train/steps_per_s"] = done / max(elapsed, 1e-9) if done else 0.0
                 if on_metrics is not None:
                     on_metrics(metrics, step)
-                parts = " ".join(
-                    f"{k.split('/')[-1]}={v:.4f}" for k, v in metrics.items() if "loss" in k
-                )
-                print(f"[train {cfg.name} seed{cfg.seed}] step {step}/{tc.max_steps} {parts} "
-                      f"({elapsed:.0f}s)", flush=True)
+                if trainer.is_global_zero:  # one progress line per step, from rank 0 of a gang
+                    parts = " ".join(
+                        f"{k.split('/')[-1]}={v:.4f}" for k, v in metrics.items() if "loss" in k
+                    )
+                    print(f"[train {cfg.name} seed{cfg.seed}] step {step}/{tc.max_steps} {parts} "
+                          f"({elapsed:.0f}s)", flush=True)
             if step % tc.checkpoint_every == 0 and step < tc.max_steps:
                 self.save(trainer, module)
 
@@ -115,10 +119,27 @@ def train(
     from platform.locks import exclusive_dir
 
     with exclusive_dir(run_dir, "train", resume=resume):  # a second process stops at once
+        if cfg.train.num_workers > 1:  # data parallel on Ray Train (platform/train_ray.py)
+            from platform.train_ray import fit_on_ray
+
+            build_sampler(cfg)  # the dataset (and its cache) once, here: N ranks would race to build it
+            return fit_on_ray(cfg, run_dir, resume, on_metrics, ray_worker)
         return _train(cfg, run_dir, resume, on_metrics)
 
 
-def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: MetricsFn | None) -> Path:
+def ray_worker(config: dict) -> None:
+    """One Ray Train worker of a data-parallel run: `_train` as rank k of N (platform/ddp.py)."""
+    from platform.config import from_yaml
+    from platform.ddp import RankContext
+
+    run_dir = Path(config["run_dir"])
+    cfg = from_yaml(config["config_yaml"], f"{run_dir}/config.yaml")
+    ddp = RankContext(run_dir, config["invocation"])
+    ddp.run(lambda on_metrics: _train(cfg, run_dir, config["resume"], on_metrics, ddp))
+
+
+def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: MetricsFn | None,
+           ddp=None) -> Path:
     import lightning as L
     import torch
 
@@ -129,10 +150,11 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: Metri
     if cfg.train.num_threads > 0:
         torch.set_num_threads(cfg.train.num_threads)
     run_dir.mkdir(parents=True, exist_ok=True)
-    for tmp in remove_stale_temp_dirs(run_dir / "checkpoints") if (run_dir / "checkpoints").is_dir() else []:
-        print(f"[train] removed {tmp.name}, left by an interrupted checkpoint write", flush=True)
     config_yaml = dump_yaml(cfg)
-    (run_dir / "config.yaml").write_text(config_yaml)
+    if ddp is None or ddp.rank == 0:  # the run directory is rank 0's to write
+        for tmp in remove_stale_temp_dirs(run_dir / "checkpoints") if (run_dir / "checkpoints").is_dir() else []:
+            print(f"[train] removed {tmp.name}, left by an interrupted checkpoint write", flush=True)
+        (run_dir / "config.yaml").write_text(config_yaml)
     dataset, sampler = build_sampler(cfg)
     stats = dataset.statistics()
 
@@ -145,10 +167,12 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: Metri
         from platform.data.lang_embeddings import shipped_lang_embeddings
 
         policy.set_lang_embeddings(*shipped_lang_embeddings(dataset))  # kept in the checkpoint
-    module = PolicyModule(policy, cfg.train, cfg.seed)
+    module = (ddp.module if ddp else PolicyModule)(policy, cfg.train, cfg.seed)
 
     ckpt_path, start_step = None, 0
     last = latest_checkpoint(run_dir / "checkpoints")
+    if ddp is not None:  # a gang restarted by Ray Train resumes from the checkpoint it registered
+        resume, last = ddp.resume_point(resume, last)
     if resume and last is not None and (last / "trainer.ckpt").is_file():
         ckpt_path = str(last / "trainer.ckpt")
         start_step = step_of(last)
@@ -160,15 +184,15 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: Metri
         return last
 
     loader = torch.utils.data.DataLoader(
-        StepBatches(sampler, start_step, cfg.train.max_steps),
+        (ddp.batches if ddp else StepBatches)(sampler, start_step, cfg.train.max_steps),
         batch_size=None,
-        num_workers=cfg.train.num_workers,
+        num_workers=cfg.train.loader_workers,
     )
+    placement = ddp.trainer_args(cfg.train.use_gpu) if ddp else {"accelerator": cfg.train.accelerator, "devices": 1}
     trainer = L.Trainer(
         max_steps=cfg.train.max_steps,
         max_epochs=-1,
-        accelerator=cfg.train.accelerator,
-        devices=1,
+        **placement,
         precision=cfg.train.precision,
         gradient_clip_val=cfg.train.grad_clip or None,
         logger=False,
@@ -176,9 +200,12 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: Metri
         enable_progress_bar=False,
         enable_model_summary=False,
         num_sanity_val_steps=0,
-        callbacks=[_make_callback(cfg, run_dir, config_yaml, stats, on_metrics)],
+        callbacks=[_make_callback(cfg, run_dir, config_yaml, stats, on_metrics,
+                                  ddp.write_checkpoint if ddp else None)] + (ddp.callbacks() if ddp else []),
         default_root_dir=str(run_dir),
     )
+    if ddp is not None:
+        trainer = ddp.prepare(trainer)
     try:
         trainer.fit(module, train_dataloaders=loader, ckpt_path=ckpt_path)
     except NonFiniteError as err:  # log what the failing step computed (NaN included), then stop

@@ -7,6 +7,7 @@ reused. A trial that crashes is retried (`max_failures`).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -14,7 +15,7 @@ import time
 from pathlib import Path
 
 from platform import benchmarks
-from platform.config import ExperimentConfig, Layer, dump_yaml, flatten, to_dict
+from platform.config import ExperimentConfig, Layer, dump_yaml, flatten, from_yaml, to_dict
 from platform.files import atomic_write_text
 from platform.paths import resolve_path
 from platform.sweep.callback import trial_tracker
@@ -24,9 +25,12 @@ from platform.sweep.spec import SweepSpec
 from platform.sweep.trials import (
     SweepContext,
     TrialPlan,
+    max_concurrent,
     read_plan,
     read_result,
     run_trial,
+    trial_demand,
+    trial_resources,
     write_plan,
 )
 
@@ -83,8 +87,9 @@ def _run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir
         benchmarks.prepare(base_cfg)  # once, here: parallel trials would race to collect it
         for plan in plans:
             write_plan(sweep_dir, plan)
-        cpus = ray.cluster_resources().get("CPU", 1)
-        max_conc = spec.search.max_concurrent or max(1, int(cpus // spec.cpu_per_trial))
+        cfgs = [from_yaml(p.config_yaml, f"plans/{p.key}.yaml") for p in plans] or [base_cfg]
+        max_conc = spec.search.max_concurrent or max_concurrent(
+            ray.cluster_resources(), [trial_demand(c, spec.cpu_per_trial) for c in cfgs])
         if spec.search.algorithm == "optuna":
             search_alg, num_samples = optuna_searcher(spec, base_layers, source, sweep_dir), spec.search.num_samples
             space = optuna_space(spec)
@@ -92,7 +97,8 @@ def _run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir
             search_alg, num_samples, space = None, 1, grid_space(plans)
         tuner = tune.Tuner(
             tune.with_resources(tune.with_parameters(run_trial, ctx=SweepContext(str(sweep_dir))),
-                                {"cpu": spec.cpu_per_trial}),
+                                functools.partial(trial_resources, sweep_dir=str(sweep_dir),
+                                                  cpu_per_trial=spec.cpu_per_trial)),
             param_space=space,
             tune_config=tune.TuneConfig(
                 metric=spec.metric.name, mode=spec.metric.mode, search_alg=search_alg,

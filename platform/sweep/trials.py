@@ -94,8 +94,8 @@ def plan_trial(spec: SweepSpec, base_layers: list[Layer], source: str, params: d
     when the base leaves threads at 0) and, for sampling-only params, the shared training's."""
     variants = variant_settings(spec)
     cfg = trial_config(base_layers, params, seed, source, variants)
-    if cfg.train.num_threads == 0:  # use the CPUs this trial reserved, at least one thread
-        threads = max(1, int(spec.cpu_per_trial))
+    if cfg.train.num_threads == 0:  # use the CPUs this trial (or each worker) reserved, at least one
+        threads = max(1, int(trial_demand(cfg, spec.cpu_per_trial)["CPU"] / cfg.train.num_workers))
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_threads=threads))
     plan = TrialPlan(key or trial_key(params, seed), params, seed, dump_yaml(cfg))
     train_params, sampling = split_eval_time_params(params, cfg.model)
@@ -106,6 +106,48 @@ def plan_trial(spec: SweepSpec, base_layers: list[Layer], source: str, params: d
         name = shared_train_dir("", params, cfg.model, seed).name
         plan = dataclasses.replace(plan, train_key=name, train_yaml=dump_yaml(train_cfg))
     return plan
+
+
+# A data-parallel trial's own process only waits for its Ray Train gang, then evaluates: it
+# reserves memory, not CPUs (Tune needs a non-empty bundle), for the gang's CPUs to stay free
+DRIVER_MEMORY = 512 * 2**20
+
+
+def trial_demand(cfg: ExperimentConfig, cpu_per_trial: float) -> dict[str, float]:
+    """What a trial occupies while it trains: its CPUs, or (`train.num_workers` > 1) its gang."""
+    if cfg.train.num_workers > 1:
+        from platform.train_ray import gang_resources
+
+        return {"CPU": 0.0, **gang_resources(cfg)}
+    return {"CPU": float(cpu_per_trial)}
+
+
+def trial_bundle(cfg: ExperimentConfig, cpu_per_trial: float) -> dict[str, float]:
+    """The resources Tune reserves for a trial's own process.
+
+    One process: `cpu_per_trial` CPUs. Data parallel: Ray Train V2 reserves the gang in its own
+    placement group (one bundle per worker), which cannot nest inside the trial's: a trial
+    bundle holding the gang's CPUs would leave the gang waiting for them forever
+    (docs/environment.md, "Ray"). So the trial reserves only its driver, and the sweep runs no
+    more trials at once than gangs fit (`max_concurrent`).
+    """
+    if cfg.train.num_workers > 1:
+        return {"CPU": 0.0, "memory": float(DRIVER_MEMORY)}
+    return {"CPU": float(cpu_per_trial)}
+
+
+def trial_resources(config: dict, sweep_dir: str, cpu_per_trial: float) -> Any:
+    """`tune.with_resources` callable: the PlacementGroupFactory of a trial's first plan."""
+    from ray import tune
+
+    plan = read_plan(sweep_dir, config["trial"]["runs"][0])
+    return tune.PlacementGroupFactory([trial_bundle(from_yaml(plan.config_yaml), cpu_per_trial)])
+
+
+def max_concurrent(cluster: dict[str, float], demands: list[dict[str, float]]) -> int:
+    """How many trials of the largest demand fit at once into `cluster` (at least 1)."""
+    fits = [int(cluster.get(k, 0.0) // v) for d in demands for k, v in d.items() if v > 0]
+    return max(1, min(fits)) if fits else 1
 
 
 def plan_trials(spec: SweepSpec, base_layers: list[Layer], source: str) -> list[TrialPlan]:

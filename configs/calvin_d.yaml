@@ -4,7 +4,8 @@
 # ViT-B/32 text); action chunk 10; batch 512; 20k steps on the smaller dataset.
 # Needs: the task_D_D download at data.calvin.path, local CLIP weights (set
 #   --set model.encoder.clip_vision_path=... --set model.encoder.clip_text_path=...),
-# a GPU, and calvin_env for the final evaluation (README "Official CALVIN"; else --no-eval).
+# 4 GPUs (Ray Train workers; --set train.num_workers=1 trains on one), and calvin_env for the
+# final evaluation (README "Official CALVIN"; else --no-eval).
 name: calvin_d
 seed: 242                 # the authors' default (released models: 42 / 142 / 242)
 policy: mdt
@@ -29,8 +30,12 @@ train:
   warmup_steps: 400       # authors' tri-stage schedule warms up over the first 2 %
   checkpoint_every: 2500
   log_every: 100
-  precision: 16-mixed     # authors: precision 16
+  precision: bf16-mixed   # authors: precision 16; bf16 needs no loss scaling on A100/H100
+  # the paper's 4 GPUs with DDP: 128 + 128 windows per GPU, CLA negatives gathered over all 4
+  # (model.cla.distributed_negatives); one node or several (--ray-address, README "Deployment")
   num_workers: 4
+  use_gpu: true
+  loader_workers: 2       # DataLoader processes of each GPU worker
 eval:
   benchmark: calvin_env   # the official simulator, scene D
   sequences: official     # CALVIN's 1000 chains (get_sequences, seed 0)

@@ -9,26 +9,32 @@ fingerprint: [config, code]
 seeds: [0, 1, 2]
 set:
   train.accelerator: gpu
+  # each seed trains on 4 GPUs with DDP (Ray Train), 128 + 128 windows per GPU as the paper
+  train.num_workers: 4
+  train.use_gpu: true
+  train.batch_vis: 512
+  train.batch_lang: 512
+  train.precision: bf16-mixed
 stages:
   - name: mdt
     kind: train
     label: MDT + MGF + CLA
     config: configs/playtable_paper.yaml
-    resources: {num_gpus: 1, num_cpus: 4}   # each seed trains as a Ray task on a GPU node
+    resources: {num_cpus: 1}   # each seed's driver is a Ray task; Ray Train reserves its 4 GPU workers
     set: {model.mgf.enabled: true, model.cla.enabled: true}
     paper: {table: "tab: MDTV ssl abalations", where: {method: MDT+Goal ResNets, cla: true, mgf: true}}
   - name: mdt_noaux
     kind: train
     label: MDT without MGF and CLA
     config: configs/playtable_paper.yaml
-    resources: {num_gpus: 1, num_cpus: 4}   # each seed trains as a Ray task on a GPU node
+    resources: {num_cpus: 1}   # each seed's driver is a Ray task; Ray Train reserves its 4 GPU workers
     set: {model.mgf.enabled: false, model.cla.enabled: false}
     paper: {table: "tab: MDTV ssl abalations", where: {method: MDT+Goal ResNets, cla: false, mgf: false}}
   - name: mt_act
     kind: train
     label: MT-ACT baseline
     config: configs/playtable_paper.yaml
-    resources: {num_gpus: 1, num_cpus: 4}   # each seed trains as a Ray task on a GPU node
+    resources: {num_cpus: 1}   # each seed's driver is a Ray task; Ray Train reserves its 4 GPU workers
     set: {policy: mt_act, model_preset: paper}
     paper: {table: "tab: CALVIN Long horizon", where: {train: ABCD, method: MT-ACT}}
   - name: compare

@@ -183,8 +183,11 @@ class RankContext:
         """L.Trainer arguments: Ray's DDP strategy and cluster environment on this worker's device."""
         from ray.train.lightning import RayDDPStrategy, RayLightningEnvironment
 
+        # find_unused_parameters: a policy may leave a head without gradient in every step (CLA
+        # when the data has no language windows, batch_lang 0); plain DDP would then stop
         return {"accelerator": "gpu" if use_gpu else "cpu", "devices": "auto",
-                "strategy": RayDDPStrategy(), "plugins": [RayLightningEnvironment()],
+                "strategy": RayDDPStrategy(find_unused_parameters=True),
+                "plugins": [RayLightningEnvironment()],
                 "use_distributed_sampler": False}  # each rank slices the step's batch itself
 
     def prepare(self, trainer):

@@ -24,6 +24,7 @@ with `train.use_gpu`. What changes on a rank is in `platform/ddp.py`.
 from __future__ import annotations
 
 import json
+import os
 import threading
 import uuid
 from collections.abc import Callable
@@ -83,6 +84,9 @@ def fit_on_ray(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: C
 
     init_ray()  # a local Ray, or the cluster of --ray-address / RAY_ADDRESS
     _check_v2()
+    # Ray Train V2 tees print() into its logger as well: every progress line came out twice.
+    # Set here, the driver's value reaches the controller and the workers
+    os.environ.setdefault("RAY_TRAIN_ENABLE_PRINT_PATCH", "0")
     run_dir = Path(run_dir).resolve()  # the workers' working directory is not ours
     run_dir.mkdir(parents=True, exist_ok=True)
     for name in RAY_BOOKKEEPING:  # an earlier invocation's: this one starts where --resume says

@@ -151,8 +151,10 @@ def test_cla_with_gathered_negatives_equals_the_one_process_loss_and_gradients(t
 TINY = ["data.benchmark=calvin", "model.image_size_static=32", "model.image_size_gripper=32",
         "model.mgf.image_size=32", "model.mgf.patch_size=8", "model.aug_shift_static=2",
         "model.aug_shift_gripper=2", "train.batch_vis=4", "train.batch_lang=2", "train.warmup_steps=2",
-        "train.num_threads=1", "train.log_every=1", "train.max_steps=8", "train.checkpoint_every=2"]
-SMOKE = "configs/playtable_smoke.yaml"  # the smoke preset, lr 3e-4
+        "train.num_threads=1", "train.log_every=1", "train.max_steps=8", "train.checkpoint_every=2",
+        # the tolerance below assumes this rate (the smoke preset now trains at 2e-3)
+        "train.lr=3e-4"]
+SMOKE = "configs/playtable_smoke.yaml"  # the smoke preset
 ATOL = 1e-5  # fp32, after 8 AdamW steps at lr <= 3e-4 (one step moves a weight by up to ~3e-4)
 
 

@@ -26,6 +26,17 @@ def cli_config(path: str | Path | None, overrides: list[str]) -> ExperimentConfi
         raise SystemExit(2) from None
 
 
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """`--seeds 0,1,2` as a tuple of ints; a ConfigError naming the value otherwise."""
+    try:
+        seeds = tuple(int(s) for s in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--seeds {text!r}: expected comma-separated ints") from None
+    if not seeds:
+        raise ConfigError(f"--seeds {text!r}: expected at least one seed")
+    return seeds
+
+
 def add_cluster_args(parser: argparse.ArgumentParser, what: str = "actors") -> None:
     """`--ray-address` and `--tracking-uri`."""
     parser.add_argument("--ray-address", help=f"join this Ray cluster for {what} (ray://head:10001, or auto)")

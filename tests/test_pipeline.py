@@ -100,6 +100,23 @@ def test_dry_run_lists_every_stage_and_what_it_needs(tmp_path, mlflow_uri, capsy
     assert all("run" in line for line in lines) and not (tmp_path / "mdt").exists()
 
 
+def test_seeds_flag_replaces_the_files_seeds_and_changes_the_fingerprints(tmp_path, mlflow_uri, capsys):
+    from platform.pipeline.runner import PipelineRunner
+    from platform.pipeline.spec import load_pipeline
+
+    spec = load_pipeline("pipelines/reproduce_smoke.yaml")
+    runner = PipelineRunner(spec, tmp_path, [f"tracking.uri={mlflow_uri}"], None, None)
+    assert sorted(runner.train_configs(spec.stage("mdt"))) == [0, 1, 2]
+    base = ["pipelines/reproduce_smoke.yaml", "--dry-run", "--out", str(tmp_path), "--set", f"tracking.uri={mlflow_uri}"]
+    fps = []
+    for extra in ([], ["--seeds", "0"]):
+        assert pipeline_main(base + extra) == 0
+        fps.append({line.split()[0]: line.split()[-1] for line in capsys.readouterr().out.splitlines() if line.strip()})
+    assert fps[0]["mdt"] != fps[1]["mdt"]  # one seed is another experiment, not a resume
+    assert pipeline_main(base + ["--seeds", "0,x"]) == 2
+    assert "--seeds '0,x'" in capsys.readouterr().err
+
+
 def test_bad_references_stop_with_the_stage_and_key_named(tmp_path):
     spec = nightly_like()
     spec["stages"][2]["inputs"] = {"checkpoint": "nosuch.checkpoint"}

@@ -9,10 +9,11 @@ with explicit `inputs` (platform/pipeline/spec.py), run or resumed in order by t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
-from platform.cli import add_cluster_args
+from platform.cli import add_cluster_args, parse_seeds
 from platform.config import ConfigError
 from platform.pipeline.runner import PipelineRunner, default_out_dir
 from platform.pipeline.spec import StageResult, load_pipeline
@@ -51,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--force", action="append", default=[], metavar="STAGE",
                         help="rerun this stage from scratch even if unchanged")
     parser.add_argument("--out", help="pipeline directory (default runs/pipelines/<name>)")
+    parser.add_argument("--seeds", help="comma-separated seeds replacing the file's top-level seeds, "
+                        "e.g. 0 (a stage's own seeds stay)")
     add_cluster_args(parser, "training tasks and evaluation actors")
     parser.add_argument("--dry-run", action="store_true", help="print the stages and exit")
     parser.add_argument("--publish", metavar="FILE", help="after a successful run, write its scorecard "
@@ -58,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         spec = load_pipeline(args.pipeline)
+        if args.seeds:
+            spec = dataclasses.replace(spec, seeds=parse_seeds(args.seeds))
         for name in args.force:
             spec.stage(name)
         out = Path(args.out) if args.out else default_out_dir(spec)

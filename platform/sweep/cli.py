@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from platform import benchmarks
-from platform.cli import add_cluster_args, apply_cluster_args
+from platform.cli import add_cluster_args, apply_cluster_args, parse_seeds
 from platform.config import ConfigError, build_config, config_layers
 from platform.sweep.driver import default_sweep_dir, run_sweep
 from platform.sweep.spec import load_sweep, variant_settings
@@ -58,11 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cpu_per_trial:
             spec = dataclasses.replace(spec, cpu_per_trial=args.cpu_per_trial)
         if args.seeds:
-            try:
-                seeds = tuple(int(s) for s in args.seeds.split(","))
-            except ValueError:
-                raise ConfigError(f"--seeds {args.seeds!r}: expected comma-separated ints") from None
-            spec = dataclasses.replace(spec, search=dataclasses.replace(spec.search, seeds=seeds))
+            spec = dataclasses.replace(spec, search=dataclasses.replace(spec.search, seeds=parse_seeds(args.seeds)))
         base_path = args.base or spec.base
         base_layers = config_layers(base_path, args.overrides + apply_cluster_args(args))
         base_cfg = benchmarks.finalize(build_config(base_layers))

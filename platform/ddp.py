@@ -43,8 +43,7 @@ import torch
 from platform.checkpoint import write_checkpoint
 from platform.data.batching import shard_batch
 from platform.module import NonFiniteError, PolicyModule, StepBatches, to_play_batch
-from platform.tracking import numeric
-from platform.tracking_buffer import _drop_partial_line, _logged_pairs
+from platform.tracking_buffer import MetricsJournal
 
 DDP_DIR = "ddp"  # inside the run directory: the rank-0 journal and the record of each start
 JOURNAL = "metrics.jsonl"
@@ -68,31 +67,13 @@ def step_seed(seed: int, step: int) -> int:
     return seed * 1_000_003 + step
 
 
-class RankJournal:
-    """Rank 0's metrics, one JSON line per step (`{"step", "ts", "metrics"}`), each (metric,
-    step) once: a gang restarted from a checkpoint recomputes steps it had already logged."""
-
-    def __init__(self, path: Path) -> None:
-        """Open (or continue) the journal at `path`."""
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        _drop_partial_line(self.path)  # a line cut by a killed worker was never complete
-        self._logged = _logged_pairs(self.path)
-        self._file = open(self.path, "ab")
+class RankJournal(MetricsJournal):
+    """Rank 0's metrics journal (platform/tracking_buffer.py's format), which the calling
+    process follows: a gang restarted from a checkpoint recomputes steps it had logged."""
 
     def log_metrics(self, metrics: dict[str, Any], step: int) -> None:
         """Append what is new at `step` (NaN and inf kept)."""
-        fresh = {k: v for k, v in numeric(metrics).items() if (k, int(step)) not in self._logged}
-        if not fresh:
-            return
-        self._logged.update((k, int(step)) for k in fresh)
-        record = {"step": int(step), "ts": int(time.time() * 1000), "metrics": fresh}
-        self._file.write((json.dumps(record) + "\n").encode())
-        self._file.flush()
-
-    def close(self) -> None:
-        """Close the file."""
-        self._file.close()
+        self.append(metrics, step)
 
 
 def read_records(path: Path, offset: int = 0) -> tuple[list[dict], int]:

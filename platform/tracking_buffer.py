@@ -66,11 +66,7 @@ class RunTracking:
             "sent_bytes": 0, "artifacts": [], "status": None}
         self._save()
         self.journal_path = self.dir / JOURNAL
-        _drop_partial_line(self.journal_path)  # a line cut by a crash was never sent
-        # a run resumed from a checkpoint older than its last logged step recomputes those
-        # steps: the journal already holds them, so the server gets each step once
-        self._logged = _logged_pairs(self.journal_path)
-        self._journal = open(self.journal_path, "ab")
+        self._journal = MetricsJournal(self.journal_path)
         self._wake, self._closing = threading.Event(), threading.Event()
         self._deadline = float("inf")
         self.down_since: float | None = None
@@ -85,14 +81,8 @@ class RunTracking:
     # -- the training side: never touches the network -----------------------------------------
     def log_metrics(self, metrics: dict[str, Any], step: int) -> None:
         """Append `metrics` at `step` to the journal (NaN and inf kept) and wake the writer."""
-        fresh = {k: v for k, v in numeric(metrics).items() if (k, int(step)) not in self._logged}
-        if not fresh:
-            return
-        self._logged.update((k, int(step)) for k in fresh)
-        record = {"step": int(step), "ts": int(time.time() * 1000), "metrics": fresh}
-        self._journal.write((json.dumps(record) + "\n").encode())
-        self._journal.flush()  # in the OS's hands now: it survives a killed process
-        self._wake.set()
+        if self._journal.append(metrics, step):
+            self._wake.set()
 
     def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
         """Owe an upload of `path`; it is sent by `finish` (or `replay_run_dir`)."""
@@ -167,6 +157,35 @@ class RunTracking:
 
     def _save(self) -> None:
         atomic_write_text(self.dir / STATE, json.dumps(self.state, indent=1))
+
+
+class MetricsJournal:
+    """A run's metrics, one JSON line per step (`{"step", "ts", "metrics"}`), each (metric,
+    step) once: a run resumed from a checkpoint older than its last logged step recomputes
+    those steps, and the journal already holds them, so the server gets each step once."""
+
+    def __init__(self, path: Path) -> None:
+        """Open (or continue) the journal at `path`."""
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        _drop_partial_line(self.path)  # a line cut by a killed process was never complete
+        self._logged = _logged_pairs(self.path)
+        self._file = open(self.path, "ab")
+
+    def append(self, metrics: dict[str, Any], step: int) -> bool:
+        """Append what is new at `step` (NaN and inf kept); whether anything was."""
+        fresh = {k: v for k, v in numeric(metrics).items() if (k, int(step)) not in self._logged}
+        if not fresh:
+            return False
+        self._logged.update((k, int(step)) for k in fresh)
+        record = {"step": int(step), "ts": int(time.time() * 1000), "metrics": fresh}
+        self._file.write((json.dumps(record) + "\n").encode())
+        self._file.flush()  # in the OS's hands now: it survives a killed process
+        return True
+
+    def close(self) -> None:
+        """Close the file."""
+        self._file.close()
 
 
 def read_state(folder: Path) -> dict | None:

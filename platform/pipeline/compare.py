@@ -23,16 +23,22 @@ from platform.stats import estimate, mean_std
 PAPER_FILE = Path(__file__).resolve().parent.parent / "paper_results.yaml"
 
 
+def read_entries(path: Path, section: str, what: str, required: tuple[str, ...]) -> dict[str, dict]:
+    """The non-empty mapping `section` of a YAML data file, each entry holding `required`."""
+    entries = read_yaml(path).get(section)
+    if not isinstance(entries, dict) or not entries:
+        raise ConfigError(f"{path}: expected a non-empty mapping '{section}'")
+    for name, entry in entries.items():
+        lacking = [k for k in required if not isinstance(entry, dict) or k not in entry]
+        if lacking:
+            raise ConfigError(f"{path}: {what} {name!r} lacks '{lacking[0]}'")
+    return entries
+
+
 def load_paper_tables(path: Path = PAPER_FILE) -> dict[str, dict]:
     """The paper's tables: label -> {caption, keys, columns, rows}."""
-    data = read_yaml(path)
-    tables = data.get("tables")
-    if not isinstance(tables, dict) or not tables:
-        raise ConfigError(f"{path}: expected a non-empty mapping 'tables'")
+    tables = read_entries(path, "tables", "table", ("keys", "columns", "rows"))
     for label, table in tables.items():
-        for key in ("keys", "columns", "rows"):
-            if key not in table:
-                raise ConfigError(f"{path}: table {label!r} lacks '{key}'")
         for row in table["rows"]:
             missing = [k for k in table["keys"] if k not in row]
             unknown = [k for k in row if k not in table["keys"] and k not in table["columns"]]

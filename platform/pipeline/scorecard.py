@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from platform import stats
-from platform.config import ConfigError, read_yaml, suggest
-from platform.pipeline.compare import load_paper_tables, paper_column, paper_row
+from platform.config import ConfigError, suggest
+from platform.pipeline.compare import load_paper_tables, paper_column, paper_row, read_entries
 
 CLAIMS_FILE = Path(__file__).resolve().parent.parent / "paper_claims.yaml"
 DIRECTIONS = ("higher", "lower")
@@ -25,14 +25,8 @@ DIRECTIONS = ("higher", "lower")
 
 def load_claims(path: Path = CLAIMS_FILE) -> dict[str, dict]:
     """The claims file: id -> {claim, metric, direction, paper: {treatment, control}}."""
-    data = read_yaml(path)
-    claims = data.get("claims")
-    if not isinstance(claims, dict) or not claims:
-        raise ConfigError(f"{path}: expected a non-empty mapping 'claims'")
+    claims = read_entries(path, "claims", "claim", ("claim", "metric", "direction", "paper"))
     for name, c in claims.items():
-        for key in ("claim", "metric", "direction", "paper"):
-            if key not in c:
-                raise ConfigError(f"{path}: claim {name!r} lacks '{key}'")
         if c["direction"] not in DIRECTIONS:
             raise ConfigError(f"{path}: claim {name!r}: direction must be one of {DIRECTIONS}, "
                               f"got {c['direction']!r}")

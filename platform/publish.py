@@ -76,13 +76,18 @@ def readme_blocks(readme: Path = README) -> dict[str, str]:
     return {m["path"]: m["body"] for m in BLOCK.finditer(readme.read_text())}
 
 
-def sync_readme(readme: Path = README) -> list[str]:
-    """Copy every published file into its README block; returns the blocks that changed."""
+def sync_readme(readme: Path = README) -> tuple[list[str], list[str]]:
+    """Copy every published file into its README block; returns the blocks that changed and
+    the files not written yet (their blocks stay as they are)."""
     text = readme.read_text()
-    changed = []
+    changed, missing = [], []
 
     def fill(m: re.Match) -> str:
-        body = (PROJECT_ROOT / m["path"]).read_text()
+        path = PROJECT_ROOT / m["path"]
+        if not path.is_file():
+            missing.append(m["path"])
+            return m.group(0)
+        body = path.read_text()
         if body != m["body"]:
             changed.append(m["path"])
         return m.group(1) + body + m.group(4)
@@ -90,9 +95,13 @@ def sync_readme(readme: Path = README) -> list[str]:
     new = BLOCK.sub(fill, text)
     if new != text:
         atomic_write_text(readme, new)
-    return changed
+    return changed, missing
 
 
 if __name__ == "__main__":
-    for path in sync_readme():
-        print(f"README: updated the block of {path}")
+    updated, absent = sync_readme()
+    for name in updated:
+        print(f"README: updated the block of {name}")
+    for name in absent:
+        print(f"README: {name} is not written yet (run the command named above its block)", file=sys.stderr)
+    sys.exit(1 if absent else 0)

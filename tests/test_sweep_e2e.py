@@ -69,6 +69,18 @@ def test_sweep_file_with_unknown_param_key_stops_before_running(tmp_path, capsys
     assert "params.model.mgf.mask_rate" in err and "model.mgf.mask_ratio" in err
 
 
+def test_an_unfinished_sweep_exits_1_and_publishes_nothing(tmp_path, monkeypatch, capsys):
+    import platform.sweep.cli as cli
+
+    def partial(*args, **kwargs) -> dict:  # what run_sweep returns after Ctrl-C with 1 of 3 done
+        return {"text": "| setting |", "wall_s": 5.0, "trials_ok": 1, "trials_expected": 3}
+
+    monkeypatch.setattr(cli, "run_sweep", partial)
+    dest = tmp_path / "published.md"
+    assert sweep_main(["sweeps/mgf_mask.yaml", "--out", str(tmp_path / "s"), "--publish", str(dest)]) == 1
+    assert not dest.exists() and "1 of 3 trials finished" in capsys.readouterr().err
+
+
 def test_sweep_runs_trials_tracks_them_and_resumes(tmp_path, mlflow_uri, ray_local):
     from mlflow.tracking import MlflowClient
 

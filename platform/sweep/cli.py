@@ -88,6 +88,12 @@ def main(argv: list[str] | None = None) -> int:
     except (DirLockedError, TrackingUnavailable) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if out["trials_ok"] < out["trials_expected"]:
+        # an interrupted (Ctrl-C) or partly failed sweep is resumed by the same command; its
+        # partial table is not a result to publish
+        print(f"[sweep] {out['trials_ok']} of {out['trials_expected']} trials finished; rerun the same "
+              "command to resume" + ("; nothing published" if args.publish else ""), file=sys.stderr)
+        return 1
     if args.publish:
         from platform.publish import command_line, publish
 

@@ -155,4 +155,4 @@ def _run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir
     print(f"[sweep] table: {out}\n[sweep] plot: {plot}\n[sweep] MLflow: mlflow ui --backend-store-uri "
           f"{tracker.uri}  (parent run {parent_id})")
     return {"rows": rows, "table": table, "text": text, "parent_run_id": parent_id,
-            "wall_s": time.time() - t0}
+            "wall_s": time.time() - t0, "trials_ok": done, "trials_expected": n_expected}

@@ -16,6 +16,12 @@ Each chain's sampler noise comes from its own seeded generator and the policy ac
 chain's row alone (platform/eval/scheduler.py), so results do not depend on which worker ran
 a chain or how many workers there were; each chain's details end with the robot state it
 stopped in (`final_robot_obs`), which is where two runs that diverged would show it first.
+
+Recording (`record_chains` = n): the chains with index < n (of the chain list, whichever
+worker runs them) are recorded by their worker (platform/eval/workers.py) and come back as
+`videos`: per chain its frames (one per executed step) and, per attempted instruction, its
+sentence, outcome and step count. Recording renders every step of those chains only and
+does not change what happens in them.
 """
 
 from __future__ import annotations
@@ -41,6 +47,8 @@ class ChainState:
     successes: int = 0
     task_log: list = field(default_factory=list)
     final_robot_obs: list | None = None
+    record: bool = False
+    frames: np.ndarray | None = None  # the recorded frames, once the chain has ended
 
     @property
     def task(self) -> str:
@@ -55,12 +63,25 @@ class ChainRollouts:
     instruction_for: Callable[[str], str]
     max_steps_per_task: int
     seed: int
+    record_chains: int = 0
     noun: str = "chains"
 
     def begin(self, chain: Chain) -> tuple[ChainState, list[Call]]:
-        """Reset the scene to the chain's initial state, then start its first task."""
-        return (ChainState(chain, self.max_steps_per_task),
-                [("start_chain", (chain.initial_state, chain.seed)), ("start_task", (chain.tasks[0],))])
+        """Reset the scene to the chain's initial state (recording it if its index is below
+        `record_chains`), then start its first task."""
+        record = chain.index < self.record_chains
+        # unrecorded chains make exactly the calls they always made (custom workers keep working)
+        args = (chain.initial_state, chain.seed, True) if record else (chain.initial_state, chain.seed)
+        return (ChainState(chain, self.max_steps_per_task, record=record),
+                [("start_chain", args), ("start_task", (chain.tasks[0],))])
+
+    def end(self, state: ChainState) -> list[Call]:
+        """A recorded chain's worker hands over its frames; others end with no call."""
+        return [("take_frames", ())] if state.record else []
+
+    def ended(self, state: ChainState, frames: np.ndarray) -> None:
+        """Keep the recorded frames with the chain's state."""
+        state.frames = frames
 
     def started(self, state: ChainState, obs: dict) -> dict:
         """start_task returns the observation the instruction starts from."""
@@ -111,13 +132,23 @@ def run_chains(
     execute_steps: int,
     seed: int,
     progress: bool = True,
+    record_chains: int = 0,
 ) -> dict:
-    """Run every chain on the pool; return metrics (plain numbers) and per-chain details."""
-    rollouts = ChainRollouts(instruction_for, max_steps_per_task, seed)
+    """Run every chain on the pool; return metrics (plain numbers), per-chain details and the
+    recorded chains' `videos` (see the module docstring)."""
+    rollouts = ChainRollouts(instruction_for, max_steps_per_task, seed, record_chains)
     res = run_rollouts(chains, pool, act_fn, chunk_shape, execute_steps, rollouts, progress)
     out = summarize(res.states, res.env_steps, res.wall_s, res.worker_restarts)
     out["metrics"]["eval/policy_resets"] = res.policy_resets
+    out["videos"] = [chain_video(s, instruction_for) for s in res.states if s.frames is not None]
     return out
+
+
+def chain_video(state: ChainState, instruction_for: Callable[[str], str]) -> dict:
+    """A recorded chain as plain data: its index, frames and per-instruction segments
+    (sentence, success, steps; their steps sum to the frame count)."""
+    segments = [(instruction_for(task), bool(ok), int(steps)) for task, ok, steps in state.task_log]
+    return {"chain": state.chain.index, "frames": state.frames, "segments": segments}
 
 
 def summarize(slots: list[ChainState], env_steps: int, wall_s: float, restarts: int) -> dict:

@@ -6,7 +6,9 @@ policy is told, what happens after each executed chunk); the scheduler owns ever
 which worker runs which job, one batched `act_fn` call per round for every environment in
 flight (several per actor with platform/eval/multi_env.py), one `run_chunk` round trip per
 actor per round, re-queueing the job of a worker that crashed (the pool replaces the
-worker), and progress lines. A job's sampler noise comes from its own seeded generator, and
+worker), and progress lines. A protocol may also name calls that end a job on its worker
+(`end`, e.g. fetching a recorded chain's frames); a worker that crashes during them loses
+the job, which is re-queued and run again from its start. A job's sampler noise comes from its own seeded generator, and
 the policy runner acts on each row alone with a fixed thread count (`eval.inference_threads`,
 `eval.batched_inference: false`), so results do not depend on which worker ran a job, on how
 many workers or environments per worker there are, or on what else was in the round
@@ -59,6 +61,9 @@ class Rollouts(Protocol):
     def prefers(self, job: Any, last_job: Any | None) -> bool:
         """Whether a worker that last ran `last_job` should take `job` first (env reuse)."""
 
+    # optional: end(state) -> list[Call] run when the job is done (the last result goes to
+    # ended(state, result)); a protocol without them ends its jobs with no call
+
 
 @dataclass
 class _Slot:
@@ -90,6 +95,7 @@ def run_rollouts(jobs: list[Any], pool: WorkerPool, act_fn: ActFn, chunk_shape: 
     last_job: dict[int, Any] = {}  # worker -> the job it ran last (its env may be reused)
     counters = {"env_steps": 0, "policy_resets": 0}
     n_workers = pool_slots(pool)  # environments: several per actor with eval.envs_per_worker
+    end = getattr(rollouts, "end", None)  # optional (see Rollouts)
 
     def requeue(failed: list[int]) -> None:
         for w in failed:
@@ -98,9 +104,10 @@ def run_rollouts(jobs: list[Any], pool: WorkerPool, act_fn: ActFn, chunk_shape: 
             if slot is not None:
                 queue.insert(0, slot.job)
 
-    def run_calls(calls: dict[int, list[Call]]) -> list[int]:
+    def run_calls(calls: dict[int, list[Call]], ending: frozenset[int] = frozenset()) -> list[int]:
         """Run each worker's calls in order, batched across workers; the last results go to
-        `started`. Returns the workers that crashed (their jobs are re-queued)."""
+        `started` (to `ended` for the workers in `ending`). Returns the workers that crashed
+        (their jobs are re-queued)."""
         crashed: list[int] = []
         pending = {w: list(c) for w, c in calls.items()}
         while pending:
@@ -108,7 +115,9 @@ def run_rollouts(jobs: list[Any], pool: WorkerPool, act_fn: ActFn, chunk_shape: 
             requeue(failed)
             crashed += failed
             for w, result in results.items():
-                if not pending[w]:
+                if not pending[w] and w in ending:
+                    rollouts.ended(slots[w].state, result)
+                elif not pending[w]:
                     slots[w].obs = rollouts.started(slots[w].state, result)
             pending = {w: c for w, c in pending.items() if c and w not in failed}
         return crashed
@@ -163,11 +172,17 @@ def run_rollouts(jobs: list[Any], pool: WorkerPool, act_fn: ActFn, chunk_shape: 
                 next_calls[w] = after
             else:
                 finished.append(w)
+        end_calls = {w: c for w in finished if (c := end(slots[w].state))} if end else {}
         for w in finished:  # before run_calls: a crash there re-queues the actor's other slots
-            slot = slots.pop(w)
-            done[id(slot.job)] = slot.state
-        if next_calls:
-            run_calls(next_calls)
+            if w not in end_calls:
+                slot = slots.pop(w)
+                done[id(slot.job)] = slot.state
+        if next_calls or end_calls:
+            run_calls({**next_calls, **end_calls}, frozenset(end_calls))
+        for w in end_calls:
+            if w in slots:  # its end calls ran (a crash re-queued the job instead)
+                slot = slots.pop(w)
+                done[id(slot.job)] = slot.state
         idle = [w for w in range(n_workers) if w not in slots]
         if idle and queue:
             assign(idle)

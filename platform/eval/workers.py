@@ -8,6 +8,10 @@ Workers are env-agnostic: they get an `EnvFactory`, a picklable callable that bu
 `(EnvAdapter, oracle)` inside the worker process (the play table here, the official calvin_env
 in platform/envs/calvin_env.py). The env must accept `reset(seed=, state={"symbolic": ...})`;
 the oracle is anything with CALVIN's `get_task_info_for_set(start_info, end_info, tasks)`.
+
+Recording (`start_chain(..., record=True)`): every executed step is rendered and its static
+camera frame (`rgb_static`, at the policy's image size) kept until `take_frames()`; a chain
+started without it renders only each chunk's last frame and keeps nothing, as before.
 """
 
 from __future__ import annotations
@@ -56,9 +60,14 @@ class ChainWorker:
         self.start_info: dict | None = None
         self.task: str | None = None
         self.obs: dict | None = None
+        self.recording = False
+        self.frames: list[np.ndarray] = []
 
-    def start_chain(self, symbolic: dict, seed: int) -> None:
-        """Reset the scene to a symbolic state (block placement drawn from `seed`)."""
+    def start_chain(self, symbolic: dict, seed: int, record: bool = False) -> None:
+        """Reset the scene to a symbolic state (block placement drawn from `seed`); `record`:
+        keep every executed step's static frame until `take_frames`."""
+        self.recording = bool(record)
+        self.frames = []  # a chain restarted on this worker starts its recording afresh
         self.obs = self.env.reset(seed=seed, state={"symbolic": symbolic})
 
     def start_task(self, task: str) -> dict:
@@ -77,14 +86,23 @@ class ChainWorker:
             action[6] = 1.0 if action[6] >= 0 else -1.0  # the envs take a binary gripper
             # only the chunk's last frame reaches the policy: rendering the others is wasted
             # (rendering does not touch the physics; ~8x faster on calvin_env's CPU renderer)
-            self.obs, info = self.env.step(action, render=i == len(acts) - 1)
+            self.obs, info = self.env.step(action, render=self.recording or i == len(acts) - 1)
             steps += 1
+            if self.recording:
+                # copied: an env may render into a buffer it reuses at the next step
+                self.frames.append(np.array(self.obs["rgb_static"], dtype=np.uint8))
             if self.oracle.get_task_info_for_set(self.start_info, info, {self.task}):
                 success = True
                 break
-        if success and steps < len(acts):
+        if success and steps < len(acts) and not self.recording:  # recording rendered it already
             self.obs = self.env.get_obs()  # the frame the next instruction starts from
         return _policy_obs(self.obs), success, steps
+
+    def take_frames(self) -> np.ndarray:
+        """The recorded frames (n, H, W, 3) uint8, one per executed step; stops recording."""
+        frames = np.stack(self.frames) if self.frames else np.zeros((0, 0, 0, 3), np.uint8)
+        self.frames, self.recording = [], False
+        return frames
 
     def ping(self) -> bool:
         """Liveness check."""

@@ -4,7 +4,9 @@ Runs the protocol of the benchmark that evaluates the checkpoint (platform/bench
 chains on the play table, or with `--benchmark calvin_env` on the official simulator; LIBERO
 suites for data.benchmark libero) with a pool of Ray actors (one env each), batching the
 policy's inference across them. `--untrained CONFIG` evaluates a freshly
-initialised policy of that config instead, as the floor to compare against.
+initialised policy of that config instead, as the floor to compare against. `--videos DIR`
+writes the rollout videos of the first `eval.record_chains` chains there (a training run and
+a sweep trial write them to `<run dir>/videos/`); without a directory nothing is recorded.
 """
 
 from __future__ import annotations
@@ -86,9 +88,11 @@ def run_protocol(policy, cfg: ExperimentConfig, use_ray: bool = True) -> dict:
         torch.set_num_threads(threads)
 
 
-def evaluate_checkpoint(ckpt: str | Path, cfg: ExperimentConfig | None = None, use_ray: bool = True) -> dict:
+def evaluate_checkpoint(ckpt: str | Path, cfg: ExperimentConfig | None = None, use_ray: bool = True,
+                        video_dir: str | Path | None = None) -> dict:
     """Evaluate a checkpoint's EMA policy; `cfg` overrides the eval/env sections saved in it
-    and the model's eval-time (sampling) fields; any other model change is a ConfigError."""
+    and the model's eval-time (sampling) fields; any other model change is a ConfigError.
+    `video_dir`: where the recorded chains' videos go (None: record none)."""
     from platform.checkpoint import load_policy
 
     policy, saved = load_policy(ckpt)
@@ -97,7 +101,7 @@ def evaluate_checkpoint(ckpt: str | Path, cfg: ExperimentConfig | None = None, u
         if changed:
             print("[eval] sampling overrides: " + ", ".join(f"{k}={v!r}" for k, v in changed.items()),
                   flush=True)
-    return evaluate_policy(policy, cfg or saved, use_ray=use_ray)
+    return evaluate_policy(policy, cfg or saved, use_ray=use_ray, video_dir=video_dir)
 
 
 def eval_time_keys(model_cfg) -> set[str]:
@@ -146,13 +150,45 @@ def apply_eval_time_overrides(policy, saved: ExperimentConfig, requested: Experi
     return changed
 
 
-def evaluate_policy(policy, cfg: ExperimentConfig, use_ray: bool = True) -> dict:
-    """Run the protocol, print the metrics; return them with the per-rollout `details`."""
+def evaluate_policy(policy, cfg: ExperimentConfig, use_ray: bool = True,
+                    video_dir: str | Path | None = None) -> dict:
+    """Run the protocol, print the metrics; return them with the per-rollout `details`.
+    With `video_dir`, the recorded chains' videos are written there (`write_videos`);
+    without it no chain is recorded."""
+    import dataclasses
+
+    if video_dir is None and cfg.eval.record_chains:
+        # nobody would see the frames: do not pay for rendering every step of those chains
+        cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, record_chains=0))
     result = run_protocol(policy, cfg, use_ray=use_ray)
     bench = benchmarks.eval_benchmark(cfg)
     for line in bench.report(result) if bench.report is not None else []:
         print(line, flush=True)
+    if video_dir is not None:
+        paths = write_videos(result.get("videos", []), Path(video_dir), cfg.eval.video_format)
+        if paths:
+            print(f"[eval] {len(paths)} rollout videos -> {Path(video_dir)}", flush=True)
     return {**result["metrics"], "details": result["details"]}
+
+
+def write_videos(videos: list[dict], video_dir: Path, fmt: str = "auto", fps: int = 15) -> list[Path]:
+    """Write each recorded chain (platform/eval/protocol.py: chain_video) as
+    `video_dir/chain_<index>.<mp4|gif>`, captioned; earlier chain videos there are removed
+    first, so the folder holds this evaluation's only. Returns the paths written."""
+    from platform.video import Segment, captioned_frames, write_video
+
+    if video_dir.is_dir():
+        for old in video_dir.glob("chain_*"):
+            if old.suffix in (".mp4", ".gif"):
+                old.unlink()
+    paths = []
+    for video in sorted(videos, key=lambda v: v["chain"]):
+        if not len(video["frames"]):
+            continue  # a chain that executed no step has nothing to show
+        segments = [Segment(text, steps, ok) for text, ok, steps in video["segments"]]
+        frames = captioned_frames(video["frames"], segments, hold=fps // 2)
+        paths.append(write_video(video_dir / f"chain_{video['chain']:03d}", frames, fmt, fps))
+    return paths
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -166,6 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--no-ray", action="store_true", help="run workers in-process")
     parser.add_argument("--out", help="write the results JSON here")
+    parser.add_argument("--videos", metavar="DIR", default=None,
+                        help="write the first eval.record_chains chains' rollout videos here")
     args = parser.parse_args(argv)
     from platform.checkpoint import CheckpointError
     from platform.data.errors import DatasetError
@@ -181,13 +219,13 @@ def main(argv: list[str] | None = None) -> int:
             cfg = benchmarks.finalize(load_config(args.untrained, args.overrides))
             torch.manual_seed(cfg.seed)
             policy = build_policy(cfg.policy, cfg.model)
-            result = evaluate_policy(policy, cfg, use_ray=not args.no_ray)
+            result = evaluate_policy(policy, cfg, use_ray=not args.no_ray, video_dir=args.videos)
         elif args.checkpoint:
             from platform.checkpoint import checkpoint_layers, resolve_checkpoint_dir
 
             ckpt = resolve_checkpoint_dir(args.checkpoint)
             cfg = benchmarks.finalize(build_config(checkpoint_layers(ckpt, args.overrides)))
-            result = evaluate_checkpoint(ckpt, cfg, use_ray=not args.no_ray)
+            result = evaluate_checkpoint(ckpt, cfg, use_ray=not args.no_ray, video_dir=args.videos)
         else:
             parser.error("give a checkpoint directory or --untrained CONFIG")
     except (ConfigError, FileNotFoundError, CheckpointError, DatasetError) as err:

@@ -258,7 +258,7 @@ def run_experiment(
     if evaluate:
         from platform.evaluate import evaluate_checkpoint
 
-        metrics = evaluate_checkpoint(ckpt, cfg)
+        metrics = evaluate_checkpoint(ckpt, cfg, video_dir=run_dir / "videos")
         result["metrics"] = metrics
         (run_dir / "eval.json").write_text(json.dumps(metrics, indent=1))
     return result
@@ -319,6 +319,8 @@ def _tracked_main(cfg: ExperimentConfig, run_dir: Path, args: argparse.Namespace
         if "metrics" in result:
             tracking.log_metrics(numeric(result["metrics"]), cfg.train.max_steps)
         tracking.log_checkpoint(result["checkpoint"])
+        if (run_dir / "videos").is_dir():
+            tracking.log_artifact(run_dir / "videos", "videos")  # the rollout videos
     except BaseException:
         tracking.finish("FAILED")  # bounded by flush_timeout_s, never by the server
         raise

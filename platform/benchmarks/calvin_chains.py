@@ -36,7 +36,8 @@ def eval_chains(cfg: ExperimentConfig, sequences: str) -> list:
 def evaluate_chains(act_fn: ActFn, chunk_shape: tuple[int, int], cfg: ExperimentConfig,
                     use_ray: bool, chains: list, factory: Any, sentences: dict[str, str],
                     sequences: str, simulator: str) -> dict:
-    """Run `chains` on workers built by `factory`; plain results {"metrics", "details"}."""
+    """Run `chains` on workers built by `factory`; plain results {"metrics", "details",
+    "videos"} (the first `eval.record_chains` chains' frames, platform/eval/protocol.py)."""
     from platform.eval.multi_env import make_pool
     from platform.eval.protocol import run_chains
 
@@ -59,10 +60,11 @@ def evaluate_chains(act_fn: ActFn, chunk_shape: tuple[int, int], cfg: Experiment
         print(f"[eval] {len(chains)} {sequences} chains x {ev.chain_length} on {n_workers}{envs} {simulator} "
               f"workers, {ev.max_steps_per_task} steps per instruction", flush=True)
         out = run_chains(chains, pool, act_fn, chunk_shape, sentences.__getitem__,
-                         ev.max_steps_per_task, ev.execute_steps, ev.seed)
+                         ev.max_steps_per_task, ev.execute_steps, ev.seed,
+                         record_chains=ev.record_chains)
     finally:
         pool.close()
-    return {"metrics": out["metrics"], "details": out["chains"]}
+    return {"metrics": out["metrics"], "details": out["chains"], "videos": out["videos"]}
 
 
 def chain_units(details: list[dict]) -> dict[str, list[float]]:

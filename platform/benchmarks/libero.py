@@ -45,7 +45,8 @@ def check(cfg: ExperimentConfig) -> str:
 
 
 def evaluate(act_fn: ActFn, chunk_shape: tuple[int, int], cfg: ExperimentConfig, use_ray: bool) -> dict:
-    """`rollouts_per_task` episodes per task of the suite from its fixed initial states."""
+    """`rollouts_per_task` episodes per task of the suite from its fixed initial states; no
+    episode is recorded (`eval.record_chains` applies to the chain protocols only)."""
     from platform.eval.libero_protocol import run_libero
 
     ev = cfg.eval

@@ -180,6 +180,11 @@ class EvalConfig(Extensible):
     # calvin_env, playtable on the play table
     sequences: str = "auto"
     calvin_env: CalvinEnvConfig = field(default_factory=CalvinEnvConfig)  # benchmark: calvin_env
+    # rollout videos: the chains with index < record_chains (0: none) are recorded from the
+    # static camera and written to <run dir>/videos/ (MLflow artifacts); only those chains
+    # render every step. auto: mp4 where PyAV can encode H.264 (or MPEG-4), else gif
+    record_chains: int = 2
+    video_format: str = "auto"
     ext: dict[str, Any] = field(default_factory=dict, repr=False)  # registered extra sections
 
     def __post_init__(self) -> None:
@@ -197,6 +202,10 @@ class EvalConfig(Extensible):
             raise ValueError(f"instructions must be 'val' or 'train', got {self.instructions!r}")
         if self.sequences not in ("auto", "official", "playtable"):
             raise ValueError(f"sequences must be 'auto', 'official' or 'playtable', got {self.sequences!r}")
+        if self.record_chains < 0:
+            raise ValueError(f"record_chains must be >= 0, got {self.record_chains}")
+        if self.video_format not in ("auto", "mp4", "gif"):
+            raise ValueError(f"video_format must be 'auto', 'mp4' or 'gif', got {self.video_format!r}")
         self._fill_extensions()
 
 

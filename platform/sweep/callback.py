@@ -1,12 +1,13 @@
 """Driver-side MLflow logging of a sweep: one child run per Tune trial, written from one process.
 
 A trial's child run logs the trial's plan (the YAML it trains) as params and `config.yaml`,
-the swept params as `sweep.<key>`, its metric history, and at the end its artifacts and
-checkpoint. The trial -> run id map is kept in `mlflow_runs.json` (written atomically), so a
-resumed sweep reuses the runs of its trials. Metrics, artifacts and the final status go
-through a `RunTracking` journal per trial (`<sweep>/trials/<key>/tracking/`), so a tracking
-server that goes down stops no trial and loses nothing: `python -m platform.replay <sweep dir>`
-sends what it could not take (and creates the runs of trials that started while it was down).
+the swept params as `sweep.<key>`, its metric history, and at the end its artifacts, checkpoint
+and rollout videos (`videos/`). The trial -> run id map is kept in `mlflow_runs.json` (written
+atomically), so a resumed sweep reuses the runs of its trials. Metrics, artifacts and the final
+status go through a `RunTracking` journal per trial (`<sweep>/trials/<key>/tracking/`), so a
+tracking server that goes down stops no trial and loses nothing: `python -m platform.replay
+<sweep dir>` sends what it could not take (and creates the runs of trials that started while
+it was down).
 """
 
 from __future__ import annotations
@@ -77,6 +78,8 @@ def trial_tracker(tracker: Any, parent_id: str, sweep_dir: Path) -> Any:
             for name in ("config.yaml", "eval.json", "result.json"):
                 if (run_dir / name).is_file():
                     journal.log_artifact(run_dir / name)
+            if (run_dir / "videos").is_dir():  # the trial's rollout videos, under videos/
+                journal.log_artifact(run_dir / "videos", "videos")
             if result.get("checkpoint") and Path(result["checkpoint"]).is_dir():
                 journal.log_checkpoint(result["checkpoint"])
             journal.finish("FINISHED")

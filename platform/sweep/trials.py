@@ -262,7 +262,7 @@ def run_eval_time_trial(cfg: ExperimentConfig, train_cfg: ExperimentConfig, trai
             fcntl.flock(lock, fcntl.LOCK_UN)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run_dir / "config.yaml", dump_yaml(cfg))
-    metrics = evaluate_checkpoint(ckpt, cfg)
+    metrics = evaluate_checkpoint(ckpt, cfg, video_dir=run_dir / "videos")
     atomic_write_text(run_dir / "eval.json", json.dumps(metrics, indent=1))
     final = {k: v for k, v in metrics.items() if k != "details"}
     # "checkpoint" is left out on purpose: the callback would copy the shared one into every run

@@ -11,6 +11,7 @@ import yaml
 from platform.paths import PROJECT_ROOT
 from platform.sweep.cli import main as sweep_main
 from platform.sweep.spec import load_sweep
+from platform.video import resolve_format
 
 pytestmark = pytest.mark.slow
 
@@ -102,7 +103,10 @@ def test_sweep_runs_trials_tracks_them_and_resumes(tmp_path, mlflow_uri, ray_loc
         assert "eval/avg_len" in child.data.metrics and "train/loss" in child.data.metrics
         assert len(client.get_metric_history(child.info.run_id, "train/loss")) >= 2
         names = {a.path for a in client.list_artifacts(child.info.run_id)}
-        assert {"config.yaml", "checkpoint"} <= names
+        assert {"config.yaml", "checkpoint", "videos"} <= names
+        # eval.record_chains (default 2) of the trial's chains, as rollout videos of its child run
+        videos = {Path(a.path).name for a in client.list_artifacts(child.info.run_id, "videos")}
+        assert videos == {f"chain_00{i}.{resolve_format('auto')}" for i in range(2)}
         # resolved once, by the driver: MLflow's config.yaml and params are what the trial trained
         trained = (sweep_dir / "trials" / child.info.run_name / "config.yaml").read_text()
         logged = Path(client.download_artifacts(child.info.run_id, "config.yaml", str(tmp_path))).read_text()

@@ -137,3 +137,27 @@ def test_an_evaluation_records_one_chain_and_scores_as_without_recording(tmp_pat
     frames = _decode(path) if path.suffix == ".mp4" else None
     steps = sum(s for _, _, s in recorded["details"][0]["log"])
     assert frames is None or (len(frames) == steps + FPS // 2 and frames[0].shape == (192, 192, 3))
+
+
+@pytest.mark.slow
+def test_ray_actors_with_several_envs_record_through_a_crash(ray_local):
+    chains = generate_chains(4, 2, seed=2)
+    calls = {"n": 0}
+    pool = MultiEnvPool(lambda: (ENV,), 2, True, 2, worker_cls=ExpertWorker, max_restarts=2)
+
+    def act(obs, texts, noise):
+        calls["n"] += 1
+        if calls["n"] == 15:
+            pool.kill_for_test(0)  # actor 0: environments 0 and 1, mid-recording
+        return zero_policy(obs, texts, noise)
+
+    try:
+        crashed = run_chains(chains, pool, act, CHUNK, lambda t: f"please {t}", 40, 10, seed=0, progress=False, record_chains=4)
+    finally:
+        pool.close()
+    local = _run(MultiEnvPool(lambda: (ENV,), 2, False, 2, worker_cls=ExpertWorker), chains, record=4)
+    assert crashed["metrics"]["eval/worker_restarts"] == 1
+    assert crashed["chains"] == local["chains"]
+    for a, b in zip(local["videos"], crashed["videos"], strict=True):
+        assert a["chain"] == b["chain"] and a["segments"] == b["segments"]
+        np.testing.assert_array_equal(a["frames"], b["frames"])  # a rerun chain's recording restarted

@@ -20,6 +20,9 @@ from platform.files import atomic_write_text
 from platform.paths import PROJECT_ROOT
 
 PARENT_TAG = "mlflow.parentRunId"
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+# MLflow 3's UI opens a custom-model experiment on its runs table (a GenAI one on traces)
+MODEL_TRAINING = "custom_model_development"
 
 
 class TrackingUnavailable(RuntimeError):
@@ -83,12 +86,14 @@ class Tracker:
                 location = (PROJECT_ROOT / "mlartifacts").as_uri()
             try:
                 self.experiment_id = self.client.create_experiment(
-                    experiment, artifact_location=location
+                    experiment, artifact_location=location, tags={EXPERIMENT_KIND_TAG: MODEL_TRAINING}
                 )
             except Exception:  # created concurrently by another process
                 self.experiment_id = self.client.get_experiment_by_name(experiment).experiment_id
         else:
             self.experiment_id = found.experiment_id
+            if EXPERIMENT_KIND_TAG not in (found.tags or {}):  # made by an earlier version
+                self.client.set_experiment_tag(self.experiment_id, EXPERIMENT_KIND_TAG, MODEL_TRAINING)
 
     def start_run(
         self, name: str, parent_run_id: str | None = None, tags: dict[str, str] | None = None

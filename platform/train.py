@@ -135,6 +135,7 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: Metri
     (run_dir / "config.yaml").write_text(config_yaml)
     dataset, sampler = build_sampler(cfg)
     stats = dataset.statistics()
+    write_dataset_description(run_dir, cfg, dataset)
 
     torch.manual_seed(cfg.seed)
     policy = build_policy(cfg.policy, cfg.model)
@@ -216,6 +217,22 @@ def _attach_frozen_caches(cfg: ExperimentConfig, policy, sampler) -> None:
         print(f"[train] frozen-encoder outputs read from caches: {', '.join(cached)}", flush=True)
 
 
+def write_dataset_description(run_dir: Path, cfg: ExperimentConfig, dataset) -> None:
+    """`dataset.json` beside config.yaml: what the run's MLflow dataset input shows."""
+    from platform.dashboard import DATASET_FILE, describe_dataset
+    from platform.files import atomic_write_text
+
+    source = str(getattr(dataset, "split_dir", "") or getattr(getattr(dataset, "cfg", None), "path", "")
+                 or cfg.data.benchmark)
+    name = f"{cfg.data.benchmark}:{Path(source).parent.name}/{Path(source).name}"
+    try:
+        text = json.dumps(describe_dataset(dataset, name, source), indent=1)
+    except Exception as err:  # noqa: BLE001 - a reader without these attributes still trains
+        print(f"[train] {run_dir / DATASET_FILE} not written ({type(err).__name__}: {err})", flush=True)
+        return
+    atomic_write_text(run_dir / DATASET_FILE, text)
+
+
 def run_experiment(
     cfg: ExperimentConfig,
     run_dir: Path,
@@ -274,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _tracked_main(cfg: ExperimentConfig, run_dir: Path, args: argparse.Namespace) -> int:
     """`main` inside the run-dir lock: one MLflow run, its metrics through RunTracking."""
+    from platform.dashboard import log_dataset_file, system_metrics
     from platform.tracking import log_run_record, numeric, resume_or_start_run, tracker_for
     from platform.tracking_buffer import RunTracking
 
@@ -286,8 +304,10 @@ def _tracked_main(cfg: ExperimentConfig, run_dir: Path, args: argparse.Namespace
     tc = cfg.tracking
     tracking = RunTracking(tracker, run_id, run_dir, tc.retry_s, tc.flush_timeout_s, name, {"kind": "train"})
     try:
-        result = run_experiment(cfg, run_dir, resume=args.resume, evaluate=not args.no_eval,
-                                on_metrics=tracking.log_metrics)
+        with system_metrics(tracker.uri, run_id):
+            result = run_experiment(cfg, run_dir, resume=args.resume, evaluate=not args.no_eval,
+                                    on_metrics=tracking.log_metrics)
+        log_dataset_file(tracker, run_id, run_dir)
         if "metrics" in result:
             tracking.log_metrics(numeric(result["metrics"]), cfg.train.max_steps)
         tracking.log_checkpoint(result["checkpoint"])

@@ -26,7 +26,7 @@ LAYERS: dict[str, int] = {
     "platform.eval": 5,
     "platform.benchmarks": 6,
     "platform.checkpoint": 7, "platform.module": 7, "platform.tracking": 7, "platform.cli": 7,
-    "platform.tracking_buffer": 7, "platform.frozen": 7,
+    "platform.tracking_buffer": 7, "platform.frozen": 7, "platform.dashboard": 7,
     "platform.train": 8, "platform.evaluate": 8, "platform.collect": 8, "platform.replay": 8,
     "platform.sweep": 9,
     "platform.pipeline": 10,

@@ -104,7 +104,7 @@ def test_sweep_runs_trials_tracks_them_and_resumes(tmp_path, mlflow_uri, ray_loc
         names = {a.path for a in client.list_artifacts(child.info.run_id)}
         assert {"config.yaml", "checkpoint"} <= names
         # resolved once, by the driver: MLflow's config.yaml and params are what the trial trained
-        trained = (sweep_dir / "trials" / child.info.run_name / "config.yaml").read_text()
+        trained = (sweep_dir / "trials" / child.data.tags["sweep.key"] / "config.yaml").read_text()
         logged = Path(client.download_artifacts(child.info.run_id, "config.yaml", str(tmp_path))).read_text()
         assert logged == trained
         assert child.data.params["train.num_threads"] == str(yaml.safe_load(trained)["train"]["num_threads"]) == "1"

@@ -16,8 +16,10 @@ from pathlib import Path
 from typing import Any
 
 from platform.config import from_yaml
+from platform.dashboard import log_dataset_file
 from platform.files import atomic_write_text
-from platform.sweep.trials import read_plan
+from platform.sweep.spec import setting_label
+from platform.sweep.trials import RUN_ID_FILE, read_plan
 
 # how long the end of one trial waits for an unreachable server (Tune's loop waits with it)
 TRIAL_FLUSH_S = 10.0
@@ -44,11 +46,15 @@ def trial_tracker(tracker: Any, parent_id: str, sweep_dir: Path) -> Any:
             key = trial.config["trial"]["key"]
             plan = read_plan(sweep_dir, trial.config["trial"]["runs"][0])
             tc = from_yaml(plan.config_yaml, f"plans/{plan.key}.yaml").tracking
-            tags = {"kind": "trial", PARENT_TAG: parent_id}
+            label = setting_label(plan.params)
+            seed = trial.config["trial"]["seed"]
+            name = f"{label},seed={seed}" if seed >= 0 else f"{label},trial={trial.trial_id}"
+            tags = {"kind": "trial", PARENT_TAG: parent_id, "sweep.setting": label, "sweep.key": key}
             offline = False
             try:
                 if not (key in self.runs and tracker.run_exists(self.runs[key])):
-                    run_id = tracker.start_run(key, parent_run_id=parent_id, tags={"kind": "trial"})
+                    run_id = tracker.start_run(name, parent_run_id=parent_id, tags={k: v for k, v in tags.items()
+                                                                                   if k != PARENT_TAG})
                     log_run_record(tracker, run_id, plan.config_yaml)
                     tracker.log_params(run_id, {f"sweep.{k}": v for k, v in plan.params.items()})
                     self.runs[key] = run_id
@@ -59,8 +65,14 @@ def trial_tracker(tracker: Any, parent_id: str, sweep_dir: Path) -> Any:
                 self.runs.pop(key, None)
                 offline = True
             run_id = self.runs.get(key, f"offline-{key}")
+            for run in trial.config["trial"]["runs"]:  # the trainable logs system metrics into it
+                id_file = sweep_dir / "trials" / run / RUN_ID_FILE
+                if offline:
+                    id_file.unlink(missing_ok=True)
+                else:
+                    atomic_write_text(id_file, run_id)
             self.journals[key] = RunTracking(tracker, run_id, sweep_dir / "trials" / key, tc.retry_s,
-                                             TRIAL_FLUSH_S, key, tags, offline=offline)
+                                             TRIAL_FLUSH_S, name, tags, offline=offline)
 
         def on_trial_result(self, iteration, trials, trial, result, **info) -> None:
             journal = self.journals.get(trial.config["trial"]["key"])
@@ -77,6 +89,8 @@ def trial_tracker(tracker: Any, parent_id: str, sweep_dir: Path) -> Any:
             for name in ("config.yaml", "eval.json", "result.json"):
                 if (run_dir / name).is_file():
                     journal.log_artifact(run_dir / name)
+            if not journal.offline:
+                log_dataset_file(tracker, journal.run_id, run_dir)
             if result.get("checkpoint") and Path(result["checkpoint"]).is_dir():
                 journal.log_checkpoint(result["checkpoint"])
             journal.finish("FINISHED")

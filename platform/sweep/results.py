@@ -9,12 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from platform import stats
-from platform.sweep.trials import fmt
-
-
-def setting_label(setting: dict[str, Any]) -> str:
-    """`mask_ratio=0.5, foresight=3` (the last part of each key), `base` for no params."""
-    return ", ".join(f"{k.split('.')[-1]}={fmt(v)}" for k, v in setting.items()) or "base"
+from platform.sweep.spec import setting_label
 
 
 def build_table(rows: list[dict], param_keys: list[str], metrics: list[str], primary: str,
@@ -27,14 +22,14 @@ def build_table(rows: list[dict], param_keys: list[str], metrics: list[str], pri
     groups: dict[str, dict] = {}
     for row in rows:
         setting = {k: row["params"].get(k) for k in param_keys}
-        entry = groups.setdefault(setting_label(setting), {"setting": setting, "seeds": [], "units": []})
+        entry = groups.setdefault(setting_label(setting, param_keys), {"setting": setting, "seeds": [], "units": []})
         entry["seeds"].append(row["seed"])
         entry["units"].append(row["units"])
     if not groups:
         return {"settings": [], "reference": None, "primary": primary, "mode": mode, "detectable": None}
     ref_label = next(iter(groups))
     if reference:
-        wanted = setting_label({k: reference.get(k) for k in param_keys})
+        wanted = setting_label({k: reference.get(k) for k in param_keys}, param_keys)
         if wanted in groups:
             ref_label = wanted
     table = []
@@ -130,7 +125,7 @@ def summary_metrics(table: dict, metrics: list[str]) -> dict[str, float]:
     """The table's numbers as MLflow metrics of the sweep's parent run."""
     out: dict[str, float] = {}
     for entry in table["settings"]:
-        label = entry["label"].replace(", ", ",")
+        label = entry["label"]
         for m in metrics:
             e = entry["estimates"].get(m)
             if e:

@@ -118,6 +118,37 @@ def _check_params(spec: SweepSpec, source: str) -> None:
         raise ConfigError(f"{source}: {{variants: ...}} params need search.algorithm grid")
 
 
+def short_names(keys: list[str]) -> dict[str, str]:
+    """Each dotted key's shortest unambiguous suffix, without a trailing `enabled`:
+    `model.cla.enabled`, `model.mgf.enabled` -> `cla`, `mgf`; `model.mgf.mask_ratio` -> `mask_ratio`."""
+    stems = {k: [p for p in k.split(".")] for k in keys}
+    for k, parts in stems.items():
+        if len(parts) > 1 and parts[-1] == "enabled":
+            stems[k] = parts[:-1]
+    out = {}
+    for k, parts in stems.items():
+        for n in range(1, len(parts) + 1):
+            name = ".".join(parts[-n:])
+            if all(".".join(o[-n:]) != name for other, o in stems.items() if other != k):
+                break
+        out[k] = name
+    return out
+
+
+def format_value(v: Any) -> str:
+    """A param value as it appears in names and tables (`on`/`off` for booleans)."""
+    if isinstance(v, bool):
+        return "on" if v else "off"
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def setting_label(setting: dict[str, Any], keys: list[str] | None = None) -> str:
+    """`cla=off,mgf=on` from a setting's values (`keys`: the sweep's params, for the short
+    names); `base` when nothing is swept."""
+    names = short_names(list(keys) if keys is not None else list(setting))
+    return ",".join(f"{names.get(k, k)}={format_value(v)}" for k, v in setting.items()) or "base"
+
+
 def grid_points(spec: SweepSpec) -> list[dict[str, Any]]:
     """Every combination of the grid params (in file order)."""
     keys = list(spec.params)

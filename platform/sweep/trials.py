@@ -151,6 +151,9 @@ def read_plan(sweep_dir: str | Path, key: str) -> TrialPlan:
     return TrialPlan(**yaml.safe_load(plan_path(sweep_dir, key).read_text()))
 
 
+RUN_ID_FILE = "mlflow_run_id"  # a trial's MLflow run: the callback writes it before Tune starts the trainable
+
+
 def run_trial(config: dict, ctx: SweepContext) -> None:
     """Ray Tune function trainable: train + evaluate the planned runs of one trial.
 
@@ -158,6 +161,8 @@ def run_trial(config: dict, ctx: SweepContext) -> None:
     an optuna trial's objective is the seed mean.
     """
     from ray import tune
+
+    from platform.dashboard import system_metrics
 
     finals = []
     for key in config["trial"]["runs"]:
@@ -167,7 +172,10 @@ def run_trial(config: dict, ctx: SweepContext) -> None:
         def report(m: dict, s: int, rd: Path = run_dir) -> None:
             tune.report({**m, "step": s, "run_dir": str(rd), "done": False})
 
-        finals.append(_run_planned(plan, Path(ctx.sweep_dir), run_dir, report))
+        id_file = run_dir / RUN_ID_FILE
+        uri = from_yaml(plan.config_yaml, f"plans/{plan.key}.yaml").tracking.resolved_uri()
+        with system_metrics(uri, id_file.read_text().strip() if id_file.is_file() else None):
+            finals.append(_run_planned(plan, Path(ctx.sweep_dir), run_dir, report))
     final = {k: v for k, v in finals[-1].items() if k != "units"}  # the driver reads them from disk
     if len(finals) > 1:
         for key in finals[0]:

@@ -18,10 +18,20 @@ from platform.config import ExperimentConfig, Layer, dump_yaml, flatten, to_dict
 from platform.files import atomic_write_text
 from platform.paths import resolve_path
 from platform.sweep.callback import trial_tracker
-from platform.sweep.results import build_table, format_table, plot_table, summary_metrics
+from platform.sweep.results import (
+    best_entry,
+    build_table,
+    format_html,
+    format_table,
+    plot_table,
+    summary_metrics,
+    summary_tags,
+    table_columns,
+)
 from platform.sweep.search import grid_space, optuna_searcher, optuna_space, plain
 from platform.sweep.spec import SweepSpec
 from platform.sweep.trials import (
+    RUN_ID_FILE,
     SweepContext,
     TrialPlan,
     read_plan,
@@ -29,6 +39,7 @@ from platform.sweep.trials import (
     run_trial,
     write_plan,
 )
+from platform.tracking import Tracker
 
 
 def default_sweep_dir(spec: SweepSpec, base_cfg: ExperimentConfig) -> Path:
@@ -66,6 +77,7 @@ def _run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir
     from ray import tune
 
     from platform.cluster import init_ray
+    from platform.dashboard import log_table, share_study_view
     from platform.tracking import log_run_record, resume_or_start_run, tracker_for
 
     os.environ.setdefault("TUNE_DISABLE_STRICT_METRIC_CHECKING", "1")
@@ -116,7 +128,7 @@ def _run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir
             trial = res.config["trial"]
             for key in trial["runs"]:
                 result = read_result(sweep_dir, key)
-                rows.append({"params": {k: plain(v) for k, v in trial["params"].items()},
+                rows.append({"key": key, "params": {k: plain(v) for k, v in trial["params"].items()},
                              "seed": read_plan(sweep_dir, key).seed,
                              "metrics": {k: v for k, v in result.items()
                                          if k.startswith("eval/") and isinstance(v, int | float)},
@@ -133,10 +145,17 @@ def _run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir
         atomic_write_text(sweep_dir / "results.json", json.dumps({"rows": rows, "table": table}, indent=1))
         plot = sweep_dir / f"{spec.name}_{spec.metric.name.replace('/', '_')}.png"
         plot_table(table, spec.metric.name, plot)
-        for path in (out, sweep_dir / "results.json", plot):
+        html = sweep_dir / "results.html"
+        atomic_write_text(html, format_html(spec.name, table, shown, plot, tasks))
+        for path in (out, html, sweep_dir / "results.json", plot):
             tracker.log_artifact(parent_id, path)
-        tracker.log_metrics(parent_id, summary_metrics(table, shown))
+        log_table(tracker, parent_id, table_columns(table, shown), "results_table.json")
+        # a few numbers and tags on the parent; every setting's numbers are in the table
+        tracker.log_metrics(parent_id, summary_metrics(table))
         tracker.log_metrics(parent_id, {"sweep/wall_s": time.time() - t0, "sweep/trials_ok": done})
+        view = share_study_view(tracker, f"sweep-{spec.name}", parent_id, "sweep.setting")
+        tracker.set_tags(parent_id, {**summary_tags(table), **({"sweep.view": view} if view else {})})
+        register_sweep_champion(tracker, spec, sweep_dir, parent_id, table, rows)
         n_expected = len(plans) if spec.search.algorithm == "grid" else spec.search.num_samples
         status = "FINISHED" if done == n_expected else "FAILED"
         tracker.end_run(parent_id, status)
@@ -147,6 +166,43 @@ def _run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir
     if task_text:
         print(f"Per-task success:\n\n{task_text}\n")
     print(f"[sweep] table: {out}\n[sweep] plot: {plot}\n[sweep] MLflow: mlflow ui --backend-store-uri "
-          f"{tracker.uri}  (parent run {parent_id})")
+          f"{tracker.uri}  (parent run {parent_id}; the trials grouped by setting: <ui>/{view or ''})")
     return {"rows": rows, "table": table, "text": text, "parent_run_id": parent_id,
             "wall_s": time.time() - t0}
+
+
+def champion_row(table: dict, rows: list[dict]) -> dict | None:
+    """The run (setting and seed) to register: the best setting by the primary metric's mean
+    and mode, and of its seeds the one with the best primary metric."""
+    best = best_entry(table)
+    if best is None:
+        return None
+    primary, sign = table["primary"], (1.0 if table["mode"] == "max" else -1.0)
+    mine = [r for r in rows if {k: r["params"].get(k) for k in best["setting"]} == best["setting"]
+            and primary in r["metrics"]]
+    return max(mine, key=lambda r: sign * r["metrics"][primary]) if mine else None
+
+
+def register_sweep_champion(tracker: Tracker, spec: SweepSpec, sweep_dir: Path, parent_id: str, table: dict,
+                            rows: list[dict]) -> int | None:
+    """The champion's checkpoint as the parent's `champion/` artifacts, registered as model
+    `sweep-<name>` with alias `champion` (best effort: printed and skipped when it cannot be)."""
+    from platform.dashboard import register_champion
+
+    row = champion_row(table, rows)
+    if row is None:
+        print("[sweep] no trial has the primary metric: no champion registered", flush=True)
+        return None
+    result = read_result(sweep_dir, row["key"])
+    ckpt = result.get("checkpoint") or result.get("shared_checkpoint")
+    if not ckpt or not Path(ckpt).is_dir():
+        print(f"[sweep] {row['key']}: result.json names no checkpoint directory ({ckpt!r}): "
+              "no champion registered", flush=True)
+        return None
+    id_file = sweep_dir / "trials" / row["key"] / RUN_ID_FILE
+    best = best_entry(table)
+    tags = {"source_run_id": id_file.read_text().strip() if id_file.is_file() else "",
+            "setting": best["label"], "seed": str(row["seed"]), "trial": row["key"],
+            table["primary"]: f"{row['metrics'][table['primary']]:.4g}"}
+    return register_champion(tracker, f"sweep-{spec.name}", parent_id, ckpt, tags,
+                             f"best checkpoint of sweep {spec.name} by {table['primary']} ({table['mode']})")

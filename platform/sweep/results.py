@@ -48,13 +48,12 @@ def build_table(rows: list[dict], param_keys: list[str], metrics: list[str], pri
             "comparisons": len(comparisons), "detectable": detectable}
 
 
-def format_table(table: dict, metrics: list[str], comparisons: bool = True) -> str:
-    """The markdown table (with the comparison columns and reading notes, or without)."""
-    primary = table["primary"]
-    short = primary.replace("eval/", "")
+def table_cells(table: dict, metrics: list[str], comparisons: bool = True) -> tuple[list[str], list[list[str]]]:
+    """The header and the rows of the results table as text cells (markdown and HTML share them)."""
+    short = table["primary"].replace("eval/", "")
     head = ["setting", "n (seeds x units)"] + [m.replace("eval/", "") for m in metrics]
     head += [f"Δ {short} vs reference", "p (Holm)", "verdict"] if comparisons else []
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = []
     for entry in table["settings"]:
         cells = [entry["label"], f"{entry['units']} ({len(entry['seeds'])} x {entry['units'] // max(1, len(entry['seeds']))})"]
         for m in metrics:
@@ -70,8 +69,64 @@ def format_table(table: dict, metrics: list[str], comparisons: bool = True) -> s
             cells += [stats.fmt_diff(comp), stats.fmt_p(comp.p_holm), comp.verdict]
         else:
             cells += ["-", "-", "-"]
-        lines.append("| " + " | ".join(cells) + " |")
+        rows.append(cells)
+    return head, rows
+
+
+def format_table(table: dict, metrics: list[str], comparisons: bool = True) -> str:
+    """The markdown table (with the comparison columns and reading notes, or without)."""
+    head, rows = table_cells(table, metrics, comparisons)
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(cells) + " |" for cells in rows]
     return "\n".join(lines) + ("\n\n" + notes(table) if comparisons else "")
+
+
+def table_columns(table: dict, metrics: list[str]) -> dict[str, list]:
+    """The results table as columns of plain values (MLflow's table artifact): per metric its
+    mean and interval, then the primary metric's comparison with the reference."""
+    cols: dict[str, list] = {"setting": [], "seeds": [], "units": []}
+    for m in metrics:
+        cols.update({f"{m} mean": [], f"{m} lo": [], f"{m} hi": []})
+    cols.update({"diff vs reference": [], "p (Holm)": [], "verdict": []})
+    for entry in table["settings"]:
+        cols["setting"].append(entry["label"])
+        cols["seeds"].append(len(entry["seeds"]))
+        cols["units"].append(entry["units"])
+        for m in metrics:
+            e = entry["estimates"].get(m) or {}
+            for part in ("mean", "lo", "hi"):
+                cols[f"{m} {part}"].append(e.get(part))
+        c = entry["comparison"] or {}
+        cols["diff vs reference"].append(None if entry["reference"] else c.get("diff"))
+        cols["p (Holm)"].append(None if entry["reference"] else c.get("p_holm"))
+        cols["verdict"].append("reference" if entry["reference"] else c.get("verdict", "-"))
+    return cols
+
+
+def format_html(title: str, table: dict, metrics: list[str], plot: Path | None = None,
+                tasks: list[str] | None = None) -> str:
+    """A standalone HTML page: the results table, its reading notes, the comparison plot
+    (embedded as a base64 PNG, so the MLflow artifact viewer shows it without other files)
+    and the per-task table."""
+    import base64
+    import html
+
+    def render(head: list[str], rows: list[list[str]]) -> str:
+        th = "".join(f"<th>{html.escape(h)}</th>" for h in head)
+        trs = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+        return f"<table><thead><tr>{th}</tr></thead><tbody>{trs}</tbody></table>"
+
+    parts = [f"<h1>{html.escape(title)}</h1>", render(*table_cells(table, metrics)),
+             f"<p>{html.escape(notes(table))}</p>"]
+    if plot is not None and plot.is_file():
+        data = base64.b64encode(plot.read_bytes()).decode()
+        parts.append(f'<img alt="{html.escape(plot.name)}" src="data:image/png;base64,{data}">')
+    if tasks:
+        parts += ["<h2>Per-task success</h2>", render(*table_cells(table, tasks, comparisons=False))]
+    style = ("body{font-family:sans-serif;margin:1.5em} table{border-collapse:collapse;margin:1em 0}"
+             "td,th{border:1px solid #bbb;padding:4px 8px;text-align:left} th{background:#eee}")
+    return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            f"<style>{style}</style></head><body>{''.join(parts)}</body></html>\n")
 
 
 def notes(table: dict) -> str:
@@ -121,19 +176,32 @@ def mlflow_key(text: str) -> str:
     return "".join(c if c.isalnum() or c in "_-./ " else "_" for c in text)
 
 
-def summary_metrics(table: dict, metrics: list[str]) -> dict[str, float]:
-    """The table's numbers as MLflow metrics of the sweep's parent run."""
-    out: dict[str, float] = {}
-    for entry in table["settings"]:
-        label = entry["label"]
-        for m in metrics:
-            e = entry["estimates"].get(m)
-            if e:
-                for part in ("mean", "lo", "hi"):
-                    out[mlflow_key(f"{m}/{label}/{part}")] = e[part]
-        if entry["comparison"]:
-            for part in ("diff", "lo", "hi", "p_holm"):
-                out[mlflow_key(f"{table['primary']}/{label}/vs_ref_{part}")] = entry["comparison"][part]
+def best_entry(table: dict) -> dict | None:
+    """The setting of a results table (platform.sweep.results.build_table) with the best mean
+    of its primary metric, by its mode; None when no setting has one."""
+    primary, sign = table["primary"], (1.0 if table.get("mode", "max") == "max" else -1.0)
+    scored = [e for e in table["settings"] if primary in e["estimates"]]
+    return max(scored, key=lambda e: sign * e["estimates"][primary]["mean"]) if scored else None
+
+
+def summary_metrics(table: dict) -> dict[str, float]:
+    """The parent run's few metrics: the best setting's mean of the primary metric (with its
+    interval) and the difference the design could detect; the full table is an artifact."""
+    primary, out = table["primary"], {}
+    best = best_entry(table)
+    if best is not None:
+        e = best["estimates"][primary]
+        out.update({mlflow_key(f"{primary}/best_{part}"): e[part] for part in ("mean", "lo", "hi")})
     if table.get("detectable") is not None:
-        out[mlflow_key(f"{table['primary']}/detectable_difference")] = table["detectable"]
+        out[mlflow_key(f"{primary}/detectable_difference")] = table["detectable"]
     return out
+
+
+def summary_tags(table: dict) -> dict[str, str]:
+    """The parent run's tags naming the best and the reference setting (the runs table can
+    show them as columns)."""
+    best = best_entry(table)
+    tags = {"sweep.primary": table["primary"], "sweep.reference": str(table.get("reference"))}
+    if best is not None:
+        tags["sweep.best"] = best["label"]
+    return tags

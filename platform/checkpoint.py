@@ -108,7 +108,10 @@ def latest_checkpoint(ckpt_root: Path) -> Path | None:
 
 
 def resolve_checkpoint_dir(path: str | Path) -> Path:
-    """Accept a step dir, a `checkpoints/` dir or a run dir; return the step dir."""
+    """Accept a step dir, a `checkpoints/` dir, a run dir or a registered model
+    (`models:/<name>@champion`, fetched from the Model Registry); return the step dir."""
+    if str(path).startswith("models:/"):
+        return registered_checkpoint(str(path))
     path = Path(path)
     if (path / "policy.pt").is_file():
         return path
@@ -119,6 +122,17 @@ def resolve_checkpoint_dir(path: str | Path) -> Path:
     raise FileNotFoundError(
         f"{path}: no checkpoint here (expected policy.pt, or a checkpoints/LATEST marker)"
     )
+
+
+def registered_checkpoint(uri: str) -> Path:
+    """A Model Registry checkpoint, downloaded into `runs/registry/` (the tracking store from
+    MLFLOW_TRACKING_URI, else the project's local store)."""
+    from platform.dashboard import download_model
+    from platform.paths import PROJECT_ROOT
+    from platform.tracking import local_store_uri
+
+    tracking_uri = os.environ.get("MLFLOW_TRACKING_URI") or local_store_uri()
+    return download_model(uri, tracking_uri, PROJECT_ROOT / "runs" / "registry")
 
 
 def load_weights(ckpt: Path) -> dict[str, Any]:

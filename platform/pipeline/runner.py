@@ -191,9 +191,52 @@ class PipelineRunner:
             print(f"[pipeline] stage '{failed}' failed; fix it and retry it alone with: "
                   f"python -m platform.pipeline {self.spec.source} --only {failed}", flush=True)
             return 1
+        if only is None:
+            self.register_champion()
         self.tracker.end_run(self.run_id, "FINISHED")
         print(f"[pipeline] {self.spec.name}: done in {time.time() - t0:.0f}s; outputs in {self.out_dir}")
         return 0
+
+    def champion(self) -> dict | None:
+        """The best seed of the train stages that recorded a checkpoint and metrics, by their
+        benchmark's primary metric and mode: {stage, seed, checkpoint, run_id, metric, value}."""
+        from platform.pipeline.stages import stage_metrics
+
+        best, best_score = None, None
+        for stage in self.spec.stages:
+            res = self.results.get(stage.name)
+            if stage.kind != "train" or res is None:
+                continue
+            names = stage_metrics(self, [stage.name])
+            sign = 1.0 if names.mode == "max" else -1.0
+            for key, ckpt in (res.outputs.get("checkpoint") or {}).items():
+                value = (res.outputs.get("metrics") or {}).get(key, {}).get(names.primary)
+                if value is None or not Path(ckpt).is_dir():
+                    continue
+                if best_score is None or sign * value > best_score:
+                    best_score = sign * value
+                    best = {"stage": stage.name, "seed": key.removeprefix("seed"), "checkpoint": ckpt,
+                            "run_id": res.seed_runs.get(key, ""), "metric": names.primary, "value": value}
+        return best
+
+    def register_champion(self) -> int | None:
+        """Register the champion's checkpoint as model `pipeline-<name>`, alias `champion`
+        (best effort: a missing metric or a store that refuses is printed and skipped)."""
+        from platform.dashboard import register_champion
+
+        try:
+            best = self.champion()
+        except Exception as err:  # noqa: BLE001 - the registry never fails a finished pipeline
+            print(f"[pipeline] no champion registered ({type(err).__name__}: {err})", flush=True)
+            return None
+        if best is None:
+            print("[pipeline] no train stage recorded a checkpoint with its primary metric: "
+                  "no champion registered", flush=True)
+            return None
+        tags = {"source_run_id": best["run_id"], "setting": f"{best['stage']},seed={best['seed']}",
+                "stage": best["stage"], "seed": best["seed"], best["metric"]: f"{best['value']:.4g}"}
+        return register_champion(self.tracker, f"pipeline-{self.spec.name}", self.run_id, best["checkpoint"],
+                                 tags, f"best checkpoint of pipeline {self.spec.name} by {best['metric']}")
 
     def _close_stale_run(self) -> None:
         """Mark the previous invocation's run KILLED if it never ended (the process died)."""

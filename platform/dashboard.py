@@ -1,6 +1,7 @@
 """What makes the MLflow UI read like a study, beside the experiment kind tag that every
-`Tracker` sets: datasets as run inputs, system metrics, the results table of a parent run, and
-the best checkpoint in the Model Registry under the alias `champion`.
+`Tracker` sets: datasets as run inputs, system metrics, the results table of a parent run, a
+shared UI view of a sweep's children grouped by setting, and the best checkpoint in the Model
+Registry under the alias `champion`.
 
 Everything here is best effort: a tracking server that does not take one of these calls is
 reported and skipped, it never stops training (the metrics themselves go through the
@@ -38,6 +39,7 @@ def describe_dataset(dataset: Any, name: str, source: str) -> dict:
     if n_frames is None:
         ids = getattr(dataset, "frame_ids", None)
         n_frames = len(ids) if ids is not None else 0
+    n_frames = int(n_frames)  # a numpy integer would not go through json
     lang = int(getattr(dataset, "len_lang", 0))
     vis = int(getattr(dataset, "len_vis", 0))
     fingerprint = json.dumps({"name": name, "source": source, "frames": n_frames, "windows": vis,

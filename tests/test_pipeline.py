@@ -146,8 +146,16 @@ def test_pipeline_runs_skips_unchanged_and_nests_runs(tmp_path, mlflow_uri, data
     seeds = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{aux_run.info.run_id}'")
     assert sorted(r.data.tags["seed"] for r in seeds) == ["0", "1"]
     assert all("eval/avg_len" in r.data.metrics and "train/loss" in r.data.metrics for r in seeds)
+    assert all(r.inputs.dataset_inputs and r.inputs.dataset_inputs[0].dataset.name.startswith("playtable:")
+               for r in seeds)
     report_run = next(r for r in stages if r.data.tags["stage"] == "report")
     assert {"report.html", "report.md"} <= {a.path for a in client.list_artifacts(report_run.info.run_id)}
+    # the best seed of the train stages by eval/avg_len, registered with the alias champion
+    champion = client.get_model_version_by_alias("pipeline-tiny_nightly", "champion")
+    assert champion.run_id == first and champion.tags["stage"] in ("aux", "noaux")
+    assert champion.tags["source_run_id"] in {r.info.run_id for r in seeds} | {
+        r.info.run_id for s in stages for r in client.search_runs(
+            [exp.experiment_id], f"tags.mlflow.parentRunId = '{s.info.run_id}'")}
 
     # Second run, nothing changed: every stage is skipped, no checkpoint is rewritten.
     ckpts = sorted(pipe.glob("*/*/seed*/checkpoints/step_*/policy.pt"))

@@ -227,6 +227,7 @@ def run_report(runner: Any, stage: StageSpec, fp: str, stage_run: str) -> StageR
 
 def train_seed(cfg: ExperimentConfig, run_dir: Path, evaluate: bool, tracker, run_id: str) -> dict:
     """Train (resuming if interrupted) and evaluate one seed; reuse its result if finished."""
+    from platform.dashboard import log_dataset_file, system_metrics
     from platform.tracking_buffer import RunTracking
     from platform.train import run_experiment
 
@@ -238,8 +239,9 @@ def train_seed(cfg: ExperimentConfig, run_dir: Path, evaluate: bool, tracker, ru
             print(f"[pipeline] {run_dir}: already finished, reusing its result", flush=True)
             result = json.loads(done.read_text())
         else:
-            out = run_experiment(cfg, run_dir, resume=True, evaluate=evaluate,
-                                 on_metrics=tracking.log_metrics)
+            with system_metrics(tracker.uri, run_id):
+                out = run_experiment(cfg, run_dir, resume=True, evaluate=evaluate,
+                                     on_metrics=tracking.log_metrics)
             metrics = out.get("metrics", {})
             result = {"checkpoint": out["checkpoint"],
                       "metrics": {k: v for k, v in metrics.items() if k != "details"},
@@ -247,6 +249,7 @@ def train_seed(cfg: ExperimentConfig, run_dir: Path, evaluate: bool, tracker, ru
             atomic_write_text(done, json.dumps(result, indent=1))
         tracking.log_metrics(result["metrics"], cfg.train.max_steps)
         tracking.log_checkpoint(result["checkpoint"])
+        log_dataset_file(tracker, run_id, run_dir)
     finally:
         tracking.finish(status=None)  # the stage ends the run
     return result

@@ -110,7 +110,7 @@ def test_batched_inference_gives_the_chain_results_of_one_forward_per_environmen
 
 @pytest.mark.slow
 def test_ray_actors_with_several_envs_match_in_process_and_survive_a_crash(ray_local):
-    chains = generate_chains(4, 5, seed=2)
+    chains = generate_chains(4, 2, seed=2)  # 2 instructions a chain: the crash lands mid-chain
 
     def run(kill_at: int | None = None) -> dict:
         pool = MultiEnvPool(lambda: (ENV,), 2, True, 2, worker_cls=ExpertWorker, max_restarts=2)
@@ -125,7 +125,7 @@ def test_ray_actors_with_several_envs_match_in_process_and_survive_a_crash(ray_l
         return _run(pool, act, chains)
 
     local = _run(MultiEnvPool(lambda: (ENV,), 2, False, 2, worker_cls=ExpertWorker), zero_policy, chains)
-    clean, crashed = run(), run(kill_at=20)
+    clean, crashed = run(), run(kill_at=6)
     assert clean["chains"] == local["chains"]
     assert crashed["metrics"]["eval/worker_restarts"] == 1
     assert [c["successes"] for c in crashed["chains"]] == [c["successes"] for c in clean["chains"]]

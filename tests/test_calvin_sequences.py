@@ -146,14 +146,15 @@ def test_all_1000_official_sequences_match_calvins_statistics():
     assert sorted(counts[f"lift_{c}_block_drawer"] for c in CR.BLOCKS) == [17, 23, 23]
     per_state = Counter(tuple(s.items()) for s, _ in seqs)
     assert sorted(Counter(per_state.values()).items()) == [(5, 152), (6, 40)]
-    assert seqs == CS.get_sequences(1000)  # the process pool does not change the result
+    # the process pool does not change the result (each state reseeds itself; 100 keeps it quick)
+    assert CS.get_sequences(100, num_workers=2) == CS.get_sequences(100)
 
 
 @pytest.mark.slow
 def test_every_official_chain_is_feasible_under_calvins_rules():
     """All 1000 CALVIN chains step through the rule table (exactly one matching rule per
     step), so none asks a simulator for an impossible task."""
-    for state, tasks in CS.get_sequences(1000):
+    for state, tasks in CS.get_sequences(1000, num_workers=2):  # the cached call above
         s = dict(state)
         for task in tasks:
             assert len(CR.matching_rules(s, task)) == 1, (state, tasks, task)

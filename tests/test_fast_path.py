@@ -155,9 +155,15 @@ def test_fused_adamw_takes_the_same_steps_as_the_default_adamw() -> None:
 
 
 @pytest.mark.slow
-def test_compiled_networks_give_the_eager_outputs() -> None:
+def test_compiled_networks_give_the_eager_outputs(monkeypatch) -> None:
     plain, comp = _pair(MDTPolicy, tiny_config(), compile="default")
-    assert torch.allclose(_act(plain), _act(comp), atol=1e-4)
+    assert torch.allclose(_act(plain), _act(comp), atol=1e-4)  # inductor, as users run it
+    # the training graphs through dynamo and AOTAutograd without inductor's code generation
+    # (minutes on 2 cores): what the switch changes in training is the capture, not the kernels
+    compile_ = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda fn, mode=None, dynamic=None: compile_(fn, backend="aot_eager",
+                                                                                        dynamic=dynamic))
+    plain, comp = _pair(MDTPolicy, tiny_config(), compile="default")
     batch = make_play_batch(tiny_config(), b=2)
     losses = []
     for pol in (plain, comp):

@@ -355,3 +355,15 @@ def test_a_calvin_env_copy_without_git_is_named_before_hydra_runs(tmp_path, monk
         check_eval(cfg)
     subprocess.run(["git", "init", "-q", str(checkout)], check=True, timeout=60)
     check_eval(cfg)  # a real checkout passes
+
+
+def test_atomic_writes_leave_no_temp_file_and_the_mode_open_would_give(tmp_path):
+    from platform.files import atomic_write_text
+
+    target = tmp_path / "out" / "results.md"
+    atomic_write_text(target, "one")
+    atomic_write_text(target, "two")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert target.read_text() == "two" and [p.name for p in target.parent.iterdir()] == ["results.md"]
+    assert target.stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600

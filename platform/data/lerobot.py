@@ -15,7 +15,6 @@ indexes the held-out episodes (or, without any, the training ones) for the offli
 from __future__ import annotations
 
 import hashlib
-import json
 import sys
 from pathlib import Path
 
@@ -23,13 +22,10 @@ import numpy as np
 
 from platform.config.lerobot import LeRobotDataConfig
 
-from . import keys as K
-from .cache import build_cache_once
-from .goal_sampling import goal_frames, goal_offsets
+from .episodic import EpisodicFrames, flush_memmaps
 from .lerobot_format import INFO_PATH, LeRobotFormatError, LeRobotMeta, read_frames, read_meta
 from .lerobot_video import decode_image_rows, decode_video_rows
 from .libero import sparse_label_split
-from .windows import WindowIndex
 
 __all__ = ["LeRobotDataConfig", "LeRobotDataset", "LeRobotFormatError", "task_label_split"]
 
@@ -80,9 +76,13 @@ def _frame_shape(meta: LeRobotMeta, key: str, size: int) -> tuple[int, int, int]
     return int(shape[0]), int(shape[1]), 3
 
 
-class LeRobotDataset(WindowIndex):
+class LeRobotDataset(EpisodicFrames):
     """Windows of a LeRobot dataset as Sample dicts (keys.py): `len_vis`, `vis_start`,
     `len_lang`, `lang_start`, `lang_last_start`, `sample_batch`, `statistics`."""
+
+    _cache_keys = tuple(name for name, _, _ in CAMERAS)  # state and actions stay in RAM
+    _segment_word = "episode"
+    _lang_outside = "window starts lie outside their labelled task run"
 
     def __init__(self, cfg: LeRobotDataConfig, split: str = "train") -> None:
         if not cfg.path:
@@ -106,9 +106,8 @@ class LeRobotDataset(WindowIndex):
                          if meta.features[getattr(cfg, a)]["dtype"] == "image"})
         frames = read_frames(meta, self.episodes, vectors, images)
         self._frames = frames  # dropped after the cache is built
-        self.ep_len = np.array([meta.episodes[e].length for e in self.episodes], dtype=np.int64)
-        self.ep_start = np.concatenate([[0], np.cumsum(self.ep_len)[:-1]]).astype(np.int64)
-        self.ep_end = self.ep_start + self.ep_len - 1  # inclusive
+        lengths = [meta.episodes[e].length for e in self.episodes]
+        self.ep_len, self.ep_start, self.ep_end = self._segments(lengths)  # ep_end inclusive
         task_idx = np.concatenate([frames[e]["task_index"] for e in self.episodes])
         missing = sorted(set(task_idx.tolist()) - set(meta.tasks))
         if missing:
@@ -190,10 +189,7 @@ class LeRobotDataset(WindowIndex):
             self._decode(out)
             return out
         base = Path(cfg.cache_dir) if cfg.cache_dir else Path(cfg.path) / ".cache_lerobot"
-        fingerprint = self._fingerprint()
-        name = hashlib.sha1(json.dumps(fingerprint, sort_keys=True).encode()).hexdigest()[:12]
-        self._cache_path = build_cache_once(base / name, fingerprint, self._write_cache)
-        return _open_cache(self._cache_path)
+        return self._build_and_open(base, self._fingerprint(), self._write_cache)
 
     def _shapes(self) -> dict[str, tuple[int, int, int]]:
         c = self.cfg
@@ -208,10 +204,7 @@ class LeRobotDataset(WindowIndex):
                                                shape=(self.num_frames, *shape))
                for name, shape in self._shapes().items()}
         self._decode(out)
-        shapes = {k: list(v.shape) for k, v in out.items()}
-        for v in out.values():
-            v.flush()
-        return shapes
+        return flush_memmaps(out)
 
     def _decode(self, out: dict[str, np.ndarray]) -> None:
         """Fill out[rgb_static], out[rgb_gripper] (N, H, W, 3) from the videos or images."""
@@ -238,99 +231,16 @@ class LeRobotDataset(WindowIndex):
                                   out[name], size, cfg.tolerance_s, key)
             done[(key, out[name].shape)] = name
 
-    def __getstate__(self) -> dict:
-        """Pickle without the memory maps (DataLoader workers reopen them)."""
-        state = dict(self.__dict__)
-        if state.get("_cache_path") is not None:
-            state["_arrays"] = None
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        if self._arrays is None:
-            self._arrays = _open_cache(self._cache_path)
-
-    def _compute_stats(self, rows: np.ndarray) -> dict:
-        """robot_obs mean/std and action bounds over the training episodes' frames."""
-        take = np.concatenate([self.ep_start[r] + np.arange(self.ep_len[r]) for r in rows]) if len(rows) else \
-            np.arange(self.num_frames)
-        robot = self.robot_obs[take].astype(np.float64)
-        act = self.actions[take]
-        return {"robot_obs": {"mean": robot.mean(0).tolist(), "std": robot.std(0).tolist()},
-                "act_min_bound": act.min(0).tolist(), "act_max_bound": act.max(0).tolist()}
-
-    # ---- index -------------------------------------------------------------------------------
-    @property
-    def num_frames(self) -> int:
-        """Total frames over the selected episodes (both splits)."""
-        return int(self.ep_len.sum())
+    def _vectors(self) -> tuple[np.ndarray, np.ndarray]:
+        """(robot_obs, actions): read from the frame tables into RAM (they are small)."""
+        return self.robot_obs, self.actions
 
     def episode_of(self, frame_ids: np.ndarray | int) -> np.ndarray:
         """Row in `self.episodes` of each global frame id."""
-        f = np.asarray(frame_ids, dtype=np.int64)
-        if np.any((f < 0) | (f >= self.num_frames)):
-            raise KeyError(f"frame ids outside [0, {self.num_frames})")
-        return np.searchsorted(self.ep_start, f, side="right") - 1
-
-    def statistics(self) -> dict:
-        """{"robot_obs": {"mean", "std"}, "act_min_bound", "act_max_bound"} (training episodes)."""
-        return json.loads(json.dumps(self._stats))
-
-    # ---- samples -----------------------------------------------------------------------------
-    def sample_batch(self, frame_ids: np.ndarray, rng: np.random.Generator,
-                     lang_indices: np.ndarray | None = None) -> dict:
-        """Stacked Samples for windows starting at global `frame_ids` (module docstring)."""
-        cfg, T = self.cfg, self.cfg.action_chunk
-        t = np.asarray(frame_ids, dtype=np.int64).ravel()
-        end = self.ep_end[self.episode_of(t)]
-        if np.any(t + T - 1 > end):
-            raise ValueError(f"windows starting at {t[t + T - 1 > end][:5].tolist()} leave their episode "
-                             f"before {T} actions")
-        if lang_indices is not None:
-            li = np.asarray(lang_indices, dtype=np.int64).ravel()
-            if li.shape != t.shape or np.any((li < 0) | (li >= self.len_lang)):
-                raise IndexError(f"lang_indices must be {t.shape[0]} ints in [0, {self.len_lang})")
-            if np.any((t < self.lang_start[li]) | (t > self.lang_last_start[li])):
-                raise ValueError("window starts lie outside their labelled task run")
-        if cfg.goal_mode == "final":
-            goal = end
-        else:
-            offsets = goal_offsets(rng, len(t), mode=cfg.goal_offset_mode, p=cfg.goal_p,
-                                   low=cfg.goal_min, high=cfg.goal_max, action_chunk=T)
-            goal = goal_frames(t, offsets, end)
-        future = np.minimum(t + cfg.foresight, end)
-        B, a = len(t), self._arrays
-        static = a["rgb_static"][np.concatenate([t, goal, future])]
-        gripper = a["rgb_gripper"][np.concatenate([t, future])]
-        labelled = lang_indices is not None
-        return {
-            K.RGB_STATIC: static[:B], K.RGB_GRIPPER: gripper[:B], K.ROBOT_OBS: self.robot_obs[t],
-            K.ACTIONS: self.actions[t[:, None] + np.arange(T)],
-            K.GOAL_RGB_STATIC: static[B : 2 * B], K.FUTURE_RGB_STATIC: static[2 * B :],
-            K.FUTURE_RGB_GRIPPER: gripper[B:], K.FRAME_ID: t.copy(), K.GOAL_FRAME_ID: goal.copy(),
-            K.LANG_TEXT: [self.lang_text[i] for i in li] if labelled else [""] * B,
-            K.HAS_LANG: np.full(B, labelled, dtype=bool),
-        }
-
-    def read_frames(self, key: str, frame_ids: np.ndarray) -> np.ndarray:
-        """Stored values of `key` (e.g. a camera) at global `frame_ids`: what frozen caches encode."""
-        return np.asarray(self._arrays[key][np.asarray(frame_ids, dtype=np.int64)])
-
-    def sample(self, frame_id: int, rng: np.random.Generator, lang_index: int | None = None) -> dict:
-        """One Sample dict for the window starting at global `frame_id`."""
-        lang = None if lang_index is None else np.array([lang_index])
-        batch = self.sample_batch(np.array([frame_id]), rng, lang)
-        out = {k: batch[k][0] for k in K.ALL}
-        out[K.FRAME_ID], out[K.HAS_LANG] = int(out[K.FRAME_ID]), bool(out[K.HAS_LANG])
-        out[K.LANG_TEXT] = str(out[K.LANG_TEXT])
-        return out
+        return self._segment_of(frame_ids)
 
     def __repr__(self) -> str:
         return (f"LeRobotDataset({self.cfg.path}, {self.meta.version}, split={self.split}, "
                 f"episodes={len(self.split_rows)}/{len(self.episodes)}, runs={len(self.run_text)}, "
                 f"labelled={int(self.run_labelled.sum())}, frames={self.num_frames})")
 
-
-def _open_cache(cache: Path) -> dict[str, np.ndarray]:
-    """The cache's arrays as read-only memory maps."""
-    return {k: np.load(cache / f"{k}.npy", mmap_mode="r") for k, _, _ in CAMERAS}

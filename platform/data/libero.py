@@ -39,11 +39,9 @@ import numpy as np
 
 from platform.config.libero import LiberoDataConfig
 
-from . import keys as K
-from .cache import build_cache_once, check_finite
+from .cache import check_finite
+from .episodic import EpisodicFrames, flush_memmaps
 from .errors import DatasetError
-from .goal_sampling import goal_frames, goal_offsets
-from .windows import WindowIndex
 
 __all__ = ["LiberoDataConfig", "LiberoDataset", "LiberoFormatError", "language_from_bddl",
            "sparse_label_split"]
@@ -179,16 +177,14 @@ def _demo_arrays(demo, path: Path, cfg: LiberoDataConfig) -> dict[str, np.ndarra
             "robot_obs": robot, "actions": actions}
 
 
-def _open_cache(cache: Path) -> dict[str, np.ndarray]:
-    """The cache's arrays as read-only memory maps."""
-    return {k: np.load(cache / f"{k}.npy", mmap_mode="r")
-            for k in ("rgb_static", "rgb_gripper", "robot_obs", "actions")}
-
-
-class LiberoDataset(WindowIndex):
+class LiberoDataset(EpisodicFrames):
     """Windows of LIBERO demonstrations as Sample dicts (keys.py), duck-compatible with
     CalvinDataset for PlayBatchSampler (`len_vis`, `vis_start`, `len_lang`, `lang_start`,
     `lang_last_start`, `sample_batch`, `statistics`)."""
+
+    _cache_keys = ("rgb_static", "rgb_gripper", "robot_obs", "actions")  # all of a demo's arrays
+    _segment_word = "demo"
+    _lang_outside = "window starts lie outside their labelled demo"
 
     def __init__(self, cfg: LiberoDataConfig) -> None:
         if not cfg.path:
@@ -210,10 +206,8 @@ class LiberoDataset(WindowIndex):
                 demo_task.append(len(self.task_lang) - 1)
                 demo_name.append(f"{path.name}:{d.name.split('/')[-1]}")
         self.demo_task = np.asarray(demo_task, dtype=np.int64)
-        self.demo_len = np.asarray(demo_len, dtype=np.int64)
+        self.demo_len, self.demo_start, self.demo_end = self._segments(demo_len)  # demo_end inclusive
         self.demo_name = demo_name
-        self.demo_start = np.concatenate([[0], np.cumsum(self.demo_len)[:-1]]).astype(np.int64)
-        self.demo_end = self.demo_start + self.demo_len - 1  # inclusive
         self.demo_labelled = np.zeros(len(demo_len), dtype=bool)
         for t, path in enumerate(self.files):
             rows = np.flatnonzero(self.demo_task == t)
@@ -269,22 +263,7 @@ class LiberoDataset(WindowIndex):
             return {k: np.concatenate([x[k] for _, _, x in parts]) for k in first}
         root = Path(cfg.path)
         base = Path(cfg.cache_dir) if cfg.cache_dir else (root if root.is_dir() else root.parent) / ".cache_libero"
-        fingerprint = self._fingerprint()
-        name = hashlib.sha1(json.dumps(fingerprint, sort_keys=True).encode()).hexdigest()[:12]
-        self._cache_path = build_cache_once(base / name, fingerprint, lambda tmp: self._write_cache(tmp, handles))
-        return _open_cache(self._cache_path)
-
-    def __getstate__(self) -> dict:
-        """Pickle without the memory maps (DataLoader workers reopen them)."""
-        state = dict(self.__dict__)
-        if state.get("_cache_path") is not None:
-            state["_arrays"] = None
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        if self._arrays is None:
-            self._arrays = _open_cache(self._cache_path)
+        return self._build_and_open(base, self._fingerprint(), lambda tmp: self._write_cache(tmp, handles))
 
     def _write_cache(self, tmp: Path, handles: list) -> dict[str, list[int]]:
         """Write the concatenated arrays as .npy memory maps into `tmp`; returns their shapes."""
@@ -305,91 +284,16 @@ class LiberoDataset(WindowIndex):
                                                 f"other demos {out[k].shape[1:]}")
                     out[k][row : row + n] = v
                 row += n
-        shapes = {k: list(v.shape) for k, v in out.items()}
-        for v in out.values():
-            v.flush()
-        del out
-        return shapes
+        return flush_memmaps(out)
 
-    def _compute_stats(self) -> dict:
-        robot = np.asarray(self._arrays["robot_obs"], dtype=np.float64)
-        act = np.asarray(self._arrays["actions"])
-        return {"robot_obs": {"mean": robot.mean(0).tolist(), "std": robot.std(0).tolist()},
-                "act_min_bound": act.min(0).tolist(), "act_max_bound": act.max(0).tolist()}
+    def _vectors(self) -> tuple[np.ndarray, np.ndarray]:
+        """(robot_obs, actions): stored beside the frames (the cache or RAM)."""
+        return self._arrays["robot_obs"], self._arrays["actions"]
 
     # ---- index (len_vis, vis_start, len_lang: WindowIndex; a labelled demo is one annotation)
-    @property
-    def num_frames(self) -> int:
-        """Total frames over all demos."""
-        return int(self.demo_len.sum())
-
     def demo_of(self, frame_ids: np.ndarray | int) -> np.ndarray:
         """Demo row of each global frame id."""
-        f = np.asarray(frame_ids, dtype=np.int64)
-        if np.any((f < 0) | (f >= self.num_frames)):
-            raise KeyError(f"frame ids outside [0, {self.num_frames})")
-        return np.searchsorted(self.demo_start, f, side="right") - 1
-
-    def statistics(self) -> dict:
-        """{"robot_obs": {"mean", "std"}, "act_min_bound", "act_max_bound"} over all frames."""
-        return json.loads(json.dumps(self._stats))
-
-    # ---- samples -----------------------------------------------------------------------------
-    def sample_batch(self, frame_ids: np.ndarray, rng: np.random.Generator,
-                     lang_indices: np.ndarray | None = None) -> dict:
-        """Stacked Samples for windows starting at global `frame_ids` (see module docstring)."""
-        cfg, T = self.cfg, self.cfg.action_chunk
-        t = np.asarray(frame_ids, dtype=np.int64).ravel()
-        demo = self.demo_of(t)
-        end = self.demo_end[demo]
-        if np.any(t + T - 1 > end):
-            raise ValueError(f"windows starting at {t[t + T - 1 > end][:5].tolist()} leave their demo "
-                             f"before {T} actions")
-        if lang_indices is not None:
-            li = np.asarray(lang_indices, dtype=np.int64).ravel()
-            if li.shape != t.shape or np.any((li < 0) | (li >= self.len_lang)):
-                raise IndexError(f"lang_indices must be {t.shape[0]} ints in [0, {self.len_lang})")
-            if np.any(self.lang_demo[li] != demo):
-                raise ValueError("window starts lie outside their labelled demo")
-        if cfg.goal_mode == "final":
-            goal = end
-        else:
-            offsets = goal_offsets(rng, len(t), mode=cfg.goal_offset_mode, p=cfg.goal_p,
-                                   low=cfg.goal_min, high=cfg.goal_max, action_chunk=T)
-            goal = goal_frames(t, offsets, end)
-        future = np.minimum(t + cfg.foresight, end)
-        B = len(t)
-        a = self._arrays
-        static = a["rgb_static"][np.concatenate([t, goal, future])]
-        gripper = a["rgb_gripper"][np.concatenate([t, future])]
-        out = {
-            K.RGB_STATIC: static[:B], K.RGB_GRIPPER: gripper[:B],
-            K.ROBOT_OBS: np.asarray(a["robot_obs"][t]),
-            K.ACTIONS: np.asarray(a["actions"][t[:, None] + np.arange(T)]),
-            K.GOAL_RGB_STATIC: static[B : 2 * B], K.FUTURE_RGB_STATIC: static[2 * B :],
-            K.FUTURE_RGB_GRIPPER: gripper[B:], K.FRAME_ID: t.copy(), K.GOAL_FRAME_ID: goal.copy(),
-        }
-        if lang_indices is None:
-            out[K.LANG_TEXT] = [""] * B
-            out[K.HAS_LANG] = np.zeros(B, dtype=bool)
-        else:
-            out[K.LANG_TEXT] = [self.lang_text[i] for i in li]
-            out[K.HAS_LANG] = np.ones(B, dtype=bool)
-        return out
-
-    def read_frames(self, key: str, frame_ids: np.ndarray) -> np.ndarray:
-        """Stored values of `key` (e.g. a camera) at global `frame_ids`: what frozen caches encode."""
-        return np.asarray(self._arrays[key][np.asarray(frame_ids, dtype=np.int64)])
-
-    def sample(self, frame_id: int, rng: np.random.Generator, lang_index: int | None = None) -> dict:
-        """One Sample dict for the window starting at global `frame_id`."""
-        lang = None if lang_index is None else np.array([lang_index])
-        batch = self.sample_batch(np.array([frame_id]), rng, lang)
-        out = {k: batch[k][0] for k in K.ALL}
-        out[K.FRAME_ID] = int(out[K.FRAME_ID])
-        out[K.HAS_LANG] = bool(out[K.HAS_LANG])
-        out[K.LANG_TEXT] = str(out[K.LANG_TEXT])
-        return out
+        return self._segment_of(frame_ids)
 
     def __repr__(self) -> str:
         return (f"LiberoDataset({self.cfg.path}, tasks={len(self.task_lang)}, demos={len(self.demo_len)}, "

@@ -6,9 +6,24 @@ Config-only (dataclasses and their checks): reading a config imports no reader o
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 # how a goal frame's offset from the observation is drawn (platform/data/goal_sampling.py)
 GOAL_OFFSET_MODES = ("paper", "authors")
+# how a reader of segmented episodes (LIBERO demos, LeRobot episodes) picks a window's goal
+GOAL_MODES = ("final", "geometric")  # the segment's last frame, or CALVIN's goal sampler
+
+
+def episode_window_checks(cfg: Any) -> tuple[tuple[str, bool, str], ...]:
+    """(key, ok, why) of the goal and window options the LIBERO and LeRobot sections share."""
+    return (
+        ("goal_mode", cfg.goal_mode in GOAL_MODES, f"must be one of {GOAL_MODES}"),
+        ("goal_offset_mode", cfg.goal_offset_mode in GOAL_OFFSET_MODES, f"must be one of {GOAL_OFFSET_MODES}"),
+        ("goal_p", 0.0 < cfg.goal_p <= 1.0, "must be in (0, 1]"),
+        ("goal_max", 1 <= cfg.goal_min <= cfg.goal_max, "must be >= goal_min >= 1"),
+        ("action_chunk", cfg.action_chunk >= 1, "must be >= 1"),
+        ("foresight", cfg.foresight >= 0, "must be >= 0"),
+    )
 
 
 @dataclass

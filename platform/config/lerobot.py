@@ -9,9 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from platform.config.calvin import GOAL_OFFSET_MODES
-
-GOAL_MODES = ("final", "geometric")  # the episode's last frame, or CALVIN's goal sampler
+from platform.config.calvin import episode_window_checks
 
 
 @dataclass
@@ -63,19 +61,12 @@ class LeRobotDataConfig:
             ("state_dim", self.state_dim >= 1, "must be >= 1"),
             ("action_dim", self.action_dim >= 1, "must be >= 1"),
             ("lang_fraction", 0.0 <= self.lang_fraction <= 1.0, "must be in [0, 1]"),
-            ("goal_mode", self.goal_mode in GOAL_MODES, f"must be one of {GOAL_MODES}"),
-            ("goal_offset_mode", self.goal_offset_mode in GOAL_OFFSET_MODES,
-             f"must be one of {GOAL_OFFSET_MODES}"),
-            ("goal_p", 0.0 < self.goal_p <= 1.0, "must be in (0, 1]"),
-            ("goal_max", 1 <= self.goal_min <= self.goal_max, "must be >= goal_min >= 1"),
-            ("action_chunk", self.action_chunk >= 1, "must be >= 1"),
-            ("foresight", self.foresight >= 0, "must be >= 0"),
             ("image_size_static", self.image_size_static >= 0, "must be >= 0"),
             ("image_size_gripper", self.image_size_gripper >= 0, "must be >= 0"),
             ("tolerance_s", self.tolerance_s > 0, "must be > 0"),
             ("eval_windows", self.eval_windows >= 1, "must be >= 1"),
         )
-        for name, ok, why in checks:
+        for name, ok, why in checks + episode_window_checks(self):
             if not ok:
                 raise ValueError(f"LeRobotDataConfig.{name} {why}, got {getattr(self, name)!r}")
         if self.episodes and set(self.holdout_episodes) - set(self.episodes):

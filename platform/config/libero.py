@@ -7,9 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from platform.config.calvin import GOAL_OFFSET_MODES
+from platform.config.calvin import episode_window_checks
 
-GOAL_MODES = ("final", "geometric")  # the demo's last frame (paper) or CALVIN's goal sampler
 RENDERERS = ("egl", "osmesa")  # MUJOCO_GL back-ends that run headless
 
 
@@ -42,15 +41,8 @@ class LiberoDataConfig:
             ("path", isinstance(self.path, str), "must be a str"),
             ("lang_fraction", 0.0 <= self.lang_fraction <= 1.0, "must be in [0, 1]"),
             ("num_demos", self.num_demos >= 0, "must be >= 0"),
-            ("goal_mode", self.goal_mode in GOAL_MODES, f"must be one of {GOAL_MODES}"),
-            ("goal_offset_mode", self.goal_offset_mode in GOAL_OFFSET_MODES,
-             f"must be one of {GOAL_OFFSET_MODES}"),
-            ("goal_p", 0.0 < self.goal_p <= 1.0, "must be in (0, 1]"),
-            ("goal_max", 1 <= self.goal_min <= self.goal_max, "must be >= goal_min >= 1"),
-            ("action_chunk", self.action_chunk >= 1, "must be >= 1"),
-            ("foresight", self.foresight >= 0, "must be >= 0"),
         )
-        for name, ok, why in checks:
+        for name, ok, why in checks + episode_window_checks(self):
             if not ok:
                 raise ValueError(f"LiberoDataConfig.{name} {why}, got {getattr(self, name)!r}")
 

@@ -3,8 +3,10 @@
 A sweep file is plain data: a base config, the metric, a search (`grid` over every listed
 value x seeds, or `optuna` over ranges) and the params. Trials run through Ray Tune; each one
 trains, evaluates and becomes an MLflow child run of the sweep's parent run. At the end the
-sweep prints and logs a table (mean and std of each metric per setting) and a bar plot.
-Re-running the same command resumes (platform/sweep/driver.py).
+sweep prints and logs a table (each setting's mean with its 95 % interval, its difference from
+the reference setting, Holm-corrected p and a verdict) and a bar plot, and registers the best
+trial as model `sweep-<name>@champion`. Re-running the same command resumes
+(platform/sweep/driver.py); a sweep that did not finish exits 1.
 """
 
 from __future__ import annotations

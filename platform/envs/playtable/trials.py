@@ -84,9 +84,9 @@ def run_official_chain(env: PlayTableEnv, expert: ScriptedExpert, index: int, se
     """The expert through CALVIN's official sequence `index` (platform/calvin/sequences.py), stopping at
     the first failure as the protocol does: (tasks done, failed task or None, env steps).
     The chain's randomness comes from (seed, index) alone."""
-    from platform.calvin.sequences import get_sequences
+    from platform.calvin.sequences import get_sequence
 
-    state, tasks = get_sequences(1000)[index]
+    state, tasks = get_sequence(index)  # its own state's sequences only, not all 1000
     rng = np.random.default_rng([seed, index])
     env.reset(seed=int(rng.integers(2**31)), state={"symbolic": dict(state)}, render=False)
     done, steps = 0, 0

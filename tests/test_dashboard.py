@@ -2,14 +2,9 @@
 table and chart, the champion in the Model Registry, and the real UI showing all of it."""
 
 import json
-import os
 import shutil
-import signal
-import socket
 import subprocess
-import sys
 import time
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -17,6 +12,7 @@ import torch
 import yaml
 
 from platform.sweep.spec import setting_label, short_names
+from tests.fixtures.mlflow_ui import chromium, mlflow_server
 
 SHOTS = Path("/tmp/mlflow_ui_shots")  # where the UI test leaves its screenshots
 TINY = [
@@ -152,16 +148,6 @@ def test_sweep_champion_is_registered_and_loads_back_with_load_policy(tiny_sweep
     assert cfg.model.cla.enabled == row["params"]["model.cla.enabled"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _chromium() -> str | None:
-    return next((p for p in (shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome")) if p), None)
-
-
 def _render(browser: str, url: str, shot: Path, tmp: Path) -> str:
     """The DOM of `url` after the SPA rendered (virtual time), and a screenshot of it."""
     base = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
@@ -173,32 +159,13 @@ def _render(browser: str, url: str, shot: Path, tmp: Path) -> str:
 
 @pytest.mark.slow
 def test_mlflow_ui_shows_the_runs_table_the_child_runs_and_the_parents_results(tiny_sweep, tmp_path):
-    browser = _chromium()
+    browser = chromium()
     if browser is None:
         pytest.skip("no chromium/chromium-browser/google-chrome on PATH (CI installs chromium)")
     from mlflow.tracking import MlflowClient
 
     exp_id = MlflowClient(tiny_sweep["uri"]).get_experiment_by_name("mdt").experiment_id
-    port = _free_port()
-    log = open(tmp_path / "server.log", "w")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
-         "--backend-store-uri", tiny_sweep["uri"], "--artifacts-destination", str(tmp_path / "artifacts")],
-        cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-        env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.time() + 240
-        while True:
-            try:
-                with urllib.request.urlopen(base + "/health", timeout=5) as resp:
-                    if resp.status == 200:
-                        break
-            except OSError:
-                pass
-            assert proc.poll() is None, (tmp_path / "server.log").read_text()[-2000:]
-            assert time.time() < deadline, "mlflow server did not become healthy in 240 s"
-            time.sleep(1)
+    with mlflow_server(tiny_sweep["uri"], tmp_path) as base:
         SHOTS.mkdir(parents=True, exist_ok=True)
         parent = tiny_sweep["parent_id"]
         view = MlflowClient(tiny_sweep["uri"]).get_run(parent).data.tags["sweep.view"]
@@ -223,10 +190,3 @@ def test_mlflow_ui_shows_the_runs_table_the_child_runs_and_the_parents_results(t
             assert name in dom["parent_results"], name
         assert "cla=on" in dom["parent_table"] and "cla=off" in dom["parent_table"]
         assert all((SHOTS / f"{n}.png").stat().st_size > 10_000 for n in pages)
-    finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-        log.close()

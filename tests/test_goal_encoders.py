@@ -5,12 +5,12 @@ embeddings, chosen by config keys. CLIP tests skip cleanly without `transformers
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import pytest
 import torch
 
+from benchmarks.random_clip import write_tokenizer
 from models.config import config_to_dict
 from models.encoders.goal import GoalImageEncoder
 from models.encoders.text import HashedTextEncoder
@@ -25,17 +25,6 @@ pytestmark = pytest.mark.usefixtures("torch_one_thread")
 PROJ = 32  # = tiny_config's goal_dim, lang_dim and transformer dim
 
 
-def _write_tokenizer_files(d: Path) -> int:
-    """A tiny CLIP BPE vocabulary (single characters, a few merges); returns its size."""
-    chars = list("abcdefghijklmnopqrstuvwxyz0123456789")
-    vocab: dict[str, int] = {}
-    for token in chars + [c + "</w>" for c in chars] + ["th", "the</w>", "<|startoftext|>", "<|endoftext|>"]:
-        vocab[token] = len(vocab)
-    (d / "vocab.json").write_text(json.dumps(vocab))
-    (d / "merges.txt").write_text("#version: 0.2\nt h\nth e</w>\n")
-    return len(vocab)
-
-
 @pytest.fixture(scope="module")
 def clip_dir(tmp_path_factory) -> Path:
     """A tiny randomly initialised CLIPModel + tokenizer saved with save_pretrained."""
@@ -43,7 +32,7 @@ def clip_dir(tmp_path_factory) -> Path:
     from transformers import CLIPConfig, CLIPModel, CLIPTokenizer
 
     d = tmp_path_factory.mktemp("tiny_clip")
-    n_vocab = _write_tokenizer_files(d)
+    n_vocab = write_tokenizer(d)
     bos, eos = n_vocab - 2, n_vocab - 1
     cfg = CLIPConfig(
         text_config=dict(vocab_size=n_vocab, hidden_size=24, intermediate_size=48, num_hidden_layers=2,

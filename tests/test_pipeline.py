@@ -16,6 +16,7 @@ from platform.config import ConfigError
 from platform.paths import PROJECT_ROOT
 from platform.pipeline.cli import main as pipeline_main
 from platform.pipeline.spec import load_pipeline
+from tests.fixtures.mlflow_ui import mlflow_server as start_mlflow_server
 
 TINY = [
     "env.image_size_static=32", "env.image_size_gripper=32",
@@ -252,14 +253,6 @@ def test_a_sweep_stage_runs_the_sweep_nested_under_its_stage(tmp_path, mlflow_ur
 # A real MLflow tracking server
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def _api(base, path, body=None):
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(base + path, data=data, headers={"Content-Type": "application/json"})
@@ -270,37 +263,8 @@ def _api(base, path, body=None):
 @pytest.fixture
 def mlflow_server(tmp_path):
     """`mlflow server` on 127.0.0.1 with a SQLite backend store, stopped after the test."""
-    port = _free_port()
-    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
-    log = open(tmp_path / "server.log", "w")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port),
-         "--workers", "1", "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}",
-         "--artifacts-destination", str(tmp_path / "artifacts")],
-        cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=env)
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 240
-    while time.time() < deadline:
-        try:
-            with urllib.request.urlopen(base + "/health", timeout=5) as resp:
-                if resp.status == 200:
-                    break
-        except OSError:
-            if proc.poll() is not None:
-                break
-            time.sleep(1)
-    else:
-        os.killpg(proc.pid, signal.SIGTERM)
-        pytest.fail("mlflow server did not become healthy in 240 s")
-    if proc.poll() is not None:
-        pytest.fail(f"mlflow server exited: {(tmp_path / 'server.log').read_text()[-2000:]}")
-    yield base
-    os.killpg(proc.pid, signal.SIGTERM)
-    try:
-        proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-    log.close()
+    with start_mlflow_server(f"sqlite:///{tmp_path / 'server.db'}", tmp_path) as base:
+        yield base
 
 
 @pytest.mark.slow

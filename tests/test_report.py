@@ -1,6 +1,5 @@
 """The report: tables beside the paper's numbers, plots, and a page that headless Chromium renders."""
 
-import shutil
 import subprocess
 
 import pytest
@@ -12,6 +11,7 @@ from platform.pipeline.compare import compare_stages
 from platform.pipeline.report import write_report
 from platform.pipeline.spec import load_pipeline
 from platform.tracking import Tracker
+from tests.fixtures.mlflow_ui import chromium
 
 
 def _night(tracker, stage, values, pipeline="rep"):
@@ -61,16 +61,9 @@ def test_report_puts_our_numbers_beside_the_papers_and_flags_the_regression(repo
     assert page.count("data:image/png;base64,") == 2 and '<tr class="bad">' in page
 
 
-def _chromium() -> str | None:
-    for name in ("chromium", "chromium-browser", "google-chrome"):
-        if shutil.which(name):
-            return shutil.which(name)
-    return None
-
-
 @pytest.mark.slow
 def test_report_opens_in_headless_chromium(report, tmp_path):
-    exe = _chromium()
+    exe = chromium()
     if exe is None:
         pytest.skip("no chromium in PATH (Debian: apt-get install chromium)")
     html, _ = report

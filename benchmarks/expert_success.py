@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from platform.calvin.sequences import get_sequences
 from platform.config.playtable import PlayTableConfig
 from platform.envs.playtable import tasks as T
 from platform.envs.playtable.env import PlayTableEnv
@@ -30,7 +31,8 @@ def _chain_worker(args: tuple[list[int], int]) -> list[tuple[int, int, str | Non
     indices, seed = args
     env = PlayTableEnv(PlayTableConfig(image_size_static=32, image_size_gripper=32, task_set="all"))
     expert = ScriptedExpert(env)
-    out = [(i, *run_official_chain(env, expert, i, seed)) for i in indices]
+    seqs = get_sequences(1000)  # once per worker, not once per chain
+    out = [(i, *run_official_chain(env, expert, i, seed, sequence=seqs[i])) for i in indices]
     env.close()
     return out
 
@@ -71,8 +73,6 @@ def run_chains(n: int, seed: int, workers: int, start: int = 0, retries: int = 0
 
 def get_chain_tasks(i: int) -> list[str]:
     """The five tasks of official chain i."""
-    from platform.calvin.sequences import get_sequences
-
     return list(get_sequences(1000)[i][1])
 
 

@@ -80,13 +80,14 @@ def trial(env: PlayTableEnv, expert: ScriptedExpert, task: str, rng: np.random.G
 
 
 def run_official_chain(env: PlayTableEnv, expert: ScriptedExpert, index: int, seed: int = 0,
-                       max_steps: int = 360) -> tuple[int, str | None, int]:
+                       max_steps: int = 360, sequence: tuple | None = None) -> tuple[int, str | None, int]:
     """The expert through CALVIN's official sequence `index` (platform/calvin/sequences.py), stopping at
     the first failure as the protocol does: (tasks done, failed task or None, env steps).
-    The chain's randomness comes from (seed, index) alone."""
+    The chain's randomness comes from (seed, index) alone. `sequence`: entry `index` of
+    get_sequences(1000), for a caller running many chains (else only its own state's are made)."""
     from platform.calvin.sequences import get_sequence
 
-    state, tasks = get_sequence(index)  # its own state's sequences only, not all 1000
+    state, tasks = sequence if sequence is not None else get_sequence(index)
     rng = np.random.default_rng([seed, index])
     env.reset(seed=int(rng.integers(2**31)), state={"symbolic": dict(state)}, render=False)
     done, steps = 0, 0

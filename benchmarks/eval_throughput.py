@@ -2,11 +2,13 @@
 batched forward per round for all environments against one forward per environment.
 
     python -m benchmarks.eval_throughput [--preset smoke|paper] [--workers 1,2] [--envs 1,4]
-                                         [--chains 16] [--max-steps 60] [--reps 3] [--threads 1]
+                                         [--groups 1,2] [--chains 16] [--max-steps 60] [--reps 3]
+                                         [--threads 1]
 
 The policy is an MDT of the preset with fixed random weights in this (driver) process, as
 `platform.evaluate` runs it; the environments are Ray actors (platform/eval/workers.py), with
-`--envs` environments each (platform/eval/multi_env.py). A random policy fails every first
+`--envs` environments each (platform/eval/multi_env.py), stepped in `--groups` turns
+(eval.pipeline_groups; 1: the policy and the actors wait on each other). A random policy fails every first
 instruction after `--max-steps` steps, so every chain costs the same work and chains/min is
 comparable across settings. Settings alternate within each repetition (median of `--reps`),
 so other load on a shared machine hits them alike.
@@ -67,9 +69,9 @@ def _warm(pool: WorkerPool) -> None:
 
 
 def chains_per_min(runner: PolicyRunner, env: PlayTableConfig, workers: int, envs: int, n_chains: int,
-                   max_steps: int, per_env: bool = False) -> tuple[float, Counting]:
+                   max_steps: int, per_env: bool = False, groups: int = 2) -> tuple[float, Counting]:
     """Chains/min of one evaluation (a fresh pool, warmed up first) and its forward counts."""
-    pool = make_pool(lambda: (env,), workers, envs, use_ray=True, worker_cpus=0.0)
+    pool = make_pool(lambda: (env,), workers, envs, use_ray=True, worker_cpus=0.0, groups=groups)
     act = Counting(runner, per_env)
     try:
         _warm(pool)
@@ -86,6 +88,7 @@ def main() -> None:
     ap.add_argument("--preset", choices=["smoke", "paper"], default="smoke")
     ap.add_argument("--workers", default="", help="comma-separated worker counts (default 1..cores)")
     ap.add_argument("--envs", default="1,4", help="comma-separated environments per worker")
+    ap.add_argument("--groups", default="1,2", help="comma-separated eval.pipeline_groups")
     ap.add_argument("--chains", type=int, default=16)
     ap.add_argument("--max-steps", type=int, default=60)
     ap.add_argument("--reps", type=int, default=3)
@@ -95,6 +98,7 @@ def main() -> None:
     cores = os.cpu_count() or 1
     workers = [int(x) for x in args.workers.split(",")] if args.workers else list(range(1, cores + 1))
     envs = [int(x) for x in args.envs.split(",")]
+    groups = [int(x) for x in args.groups.split(",")]
     cfg = PRESETS[args.preset]()
     torch.manual_seed(0)
     runner = PolicyRunner(MDTPolicy(cfg).eval())
@@ -104,37 +108,41 @@ def main() -> None:
           f"{cfg.image_size_static}/{cfg.image_size_gripper} px, {cores} cores, {args.chains} chains x "
           f"{args.max_steps} steps ==")
     print(f"load average before: {load_average()}")
-    settings = [(w, k) for k in envs for w in workers]
-    rates: dict[tuple[int, int], list[float]] = {s: [] for s in settings}
-    counts: dict[tuple[int, int], Counting] = {}
+    # a group is whole actors: with fewer actors than groups, the pool uses one group per actor
+    settings = list(dict.fromkeys((w, k, min(g, w)) for k in envs for g in groups for w in workers))
+    rates: dict[tuple[int, int, int], list[float]] = {s: [] for s in settings}
+    counts: dict[tuple[int, int, int], Counting] = {}
     for _ in range(args.reps):
-        for w, k in settings:
-            cpm, act = chains_per_min(runner, env, w, k, args.chains, args.max_steps)
-            rates[(w, k)].append(cpm)
-            counts[(w, k)] = act
-    for k in envs:
-        base = statistics.median(rates[(workers[0], k)]) / workers[0]
-        for w in workers:
-            cpm = statistics.median(rates[(w, k)])
-            c = counts[(w, k)]
-            eff = cpm / (w * base)
-            ok = "" if w == workers[0] else f" (target >= {TARGET_EFFICIENCY}: {'met' if eff >= TARGET_EFFICIENCY else 'NOT met'})"
-            print(f"workers {w} x {k} envs: {cpm:7.1f} chains/min, efficiency {eff:.2f}{ok}; "
-                  f"{c.forwards / c.rounds:.2f} forwards per round, {c.rows / c.rounds:.1f} envs per forward")
+        for w, k, g in settings:
+            cpm, act = chains_per_min(runner, env, w, k, args.chains, args.max_steps, groups=g)
+            rates[(w, k, g)].append(cpm)
+            counts[(w, k, g)] = act
+    for w, k, g in settings:
+        first = workers[0]
+        base = statistics.median(rates[(first, k, min(g, first))]) / first
+        cpm = statistics.median(rates[(w, k, g)])
+        c = counts[(w, k, g)]
+        eff = cpm / (w * base)
+        ok = "" if w == first else f" (target >= {TARGET_EFFICIENCY}: {'met' if eff >= TARGET_EFFICIENCY else 'NOT met'})"
+        print(f"workers {w} x {k} envs, {g} group(s): {cpm:7.1f} chains/min, efficiency {eff:.2f}{ok}; "
+              f"{c.forwards / c.rounds:.2f} forwards per round, {c.rows / c.rounds:.1f} envs per forward")
     w, k = workers[-1], envs[-1]
     batched, unbatched = [], []
     for _ in range(args.reps):
-        batched.append(chains_per_min(runner, env, w, k, args.chains, args.max_steps)[0])
-        cpm, act = chains_per_min(runner, env, w, k, args.chains, args.max_steps, per_env=True)
+        # one group: all w x k environments in one round, one forward against w x k forwards
+        batched.append(chains_per_min(runner, env, w, k, args.chains, args.max_steps, groups=1)[0])
+        cpm, act = chains_per_min(runner, env, w, k, args.chains, args.max_steps, per_env=True, groups=1)
         unbatched.append(cpm)
-    print(f"workers {w} x {k} envs, one forward per env: {statistics.median(unbatched):7.1f} chains/min "
+    print(f"workers {w} x {k} envs, 1 group, one forward per env: {statistics.median(unbatched):7.1f} chains/min "
           f"({act.forwards / act.rounds:.1f} forwards per round) -> batched / per-env "
           f"x{statistics.median(batched) / statistics.median(unbatched):.2f}")
     print(f"load average after: {load_average()}")
     best = max(rates, key=lambda s: statistics.median(rates[s]))
-    one = statistics.median(rates[(workers[-1], 1)]) if 1 in envs else float("nan")
-    print(f"most chains/min: {best[0]} workers x {best[1]} envs ({statistics.median(rates[best]):.1f}); "
-          f"{workers[-1]} workers x 1 env (today's default): {one:.1f}")
+    default = (workers[-1], 1, min(2, workers[-1]))
+    one = statistics.median(rates[default]) if default in rates else float("nan")
+    print(f"most chains/min: {best[0]} workers x {best[1]} envs, {best[2]} group(s) "
+          f"({statistics.median(rates[best]):.1f}); {workers[-1]} workers x 1 env, 2 groups (today's "
+          f"default): {one:.1f}")
 
 
 if __name__ == "__main__":

@@ -2,10 +2,13 @@
 play table), with today's defaults against the settings before the fast path, in this process.
 
     python -m benchmarks.smoke_trial [--steps 200] [--chains 20] [--reps 2] [--data-root data]
+                                     [--settings defaults,before,envs4,lockstep]
 
-"before": model.fast.precompute=false and train.fused_adamw=false, the two defaults of the fast
-path that reach the smoke preset (its goal encoder is a trained ResNet, so no frozen cache
-applies; channels_last was already on); "envs4": today's defaults with eval.envs_per_worker=4.
+"before": model.fast.precompute=false, train.fused_adamw=false and eval.pipeline_groups=1, the
+defaults of the fast path that reach the smoke preset (its goal encoder is a trained ResNet, so no frozen cache
+applies; channels_last was already on); "envs4": today's defaults with eval.envs_per_worker=4;
+"lockstep": today's defaults with eval.pipeline_groups=1 (the actors and the policy wait on
+each other, as before the groups took turns).
 Settings alternate within each repetition (median of --reps); each trains from scratch in a
 temp run dir on the same collected dataset (collected first if --data-root lacks it) and
 evaluates through Ray actors, one torch thread, as a sweep trial does. The full sweep's wall
@@ -24,8 +27,9 @@ from benchmarks.mdt_speed import load_average
 
 SETTINGS = {
     "defaults": [],
-    "before": ["model.fast.precompute=false", "train.fused_adamw=false"],
+    "before": ["model.fast.precompute=false", "train.fused_adamw=false", "eval.pipeline_groups=1"],
     "envs4": ["eval.envs_per_worker=4"],
+    "lockstep": ["eval.pipeline_groups=1"],
 }
 
 
@@ -56,15 +60,20 @@ def main() -> None:
     ap.add_argument("--chains", type=int, default=20)
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--data-root", default="data")
+    ap.add_argument("--settings", default=",".join(SETTINGS), help="comma-separated, 'before' always runs")
     args = ap.parse_args()
+    names = ["before"] + [n for n in args.settings.split(",") if n and n != "before"]
+    unknown = sorted(set(names) - set(SETTINGS))
+    if unknown:
+        ap.error(f"--settings: unknown {unknown}; known: {', '.join(SETTINGS)}")
     import torch
 
     torch.set_num_threads(1)
     print(f"== smoke trial: {args.steps} steps, {args.chains} chains; load average before: {load_average()} ==")
-    times: dict[str, list[tuple[float, float]]] = {k: [] for k in SETTINGS}
+    times: dict[str, list[tuple[float, float]]] = {k: [] for k in names}
     for _ in range(args.reps):
-        for name, extra in SETTINGS.items():
-            times[name].append(run_trial(extra, args))
+        for name in names:
+            times[name].append(run_trial(SETTINGS[name], args))
     med = {k: (statistics.median(t for t, _ in v), statistics.median(e for _, e in v)) for k, v in times.items()}
     tb, eb = med["before"]
     for name, (t, e) in med.items():

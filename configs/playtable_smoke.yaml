@@ -17,7 +17,7 @@ data:
     home_prob: 0.5        # half the tasks start near the reset pose, where eval chains start
     action_noise: 0.3     # DART: noisy execution, clean labels, so the policy learns recovery
 train:
-  max_steps: 1200         # 800 -> 1200 steps: 0.38 -> 0.54 first-instruction success (README, smoke)
+  max_steps: 900          # 1200 fit no 20-min sweep; 800 -> 900 steps (README, smoke; results/smoke_tuning.md)
   batch_vis: 32
   batch_lang: 32
   lr: 2.0e-3              # paper 1e-4 at batch 512; this tiny model learns fastest at 2e-3 (README)

@@ -87,12 +87,19 @@ def test_several_envs_per_actor_give_the_chain_results_of_one_env_per_actor():
 
 def test_a_policy_step_for_n_environments_is_one_batched_forward():
     chains = generate_chains(6, 5, seed=0)
-    rec = Recorder(PolicyRunner(_fixed_mdt()))
-    out = _run(MultiEnvPool(lambda: (ENV,), 2, False, 3), rec, chains, max_steps=30)
+    runner = PolicyRunner(_fixed_mdt())
+    rec = Recorder(runner)
+    out = _run(MultiEnvPool(lambda: (ENV,), 2, False, 3, groups=1), rec, chains, max_steps=30)
     # 6 chains on 6 environments, every first instruction fails after 30 steps = 3 chunks:
     # 3 rounds, each ONE forward over all 6 environments
     assert rec.sizes == [6, 6, 6]
     assert out["metrics"]["eval/env_steps"] == 6 * 30
+    # two groups (the default) take turns: one forward per actor's 3 environments, 6 in all,
+    # and the same chains and actions as one group
+    turns = Recorder(runner)
+    piped = _run(MultiEnvPool(lambda: (ENV,), 2, False, 3), turns, chains, max_steps=30)
+    assert turns.sizes == [3] * 6 and piped["chains"] == out["chains"]
+    np.testing.assert_array_equal(np.concatenate(turns.actions[0:2]), rec.actions[0])
 
 
 def test_batched_inference_gives_the_chain_results_of_one_forward_per_environment():
@@ -101,7 +108,7 @@ def test_batched_inference_gives_the_chain_results_of_one_forward_per_environmen
     batched = Recorder(PolicyRunner(policy))
     unbatched = Recorder(OneForwardPerEnv(PolicyRunner(policy)))
     a = _run(MultiEnvPool(lambda: (ENV,), 1, False, 4), batched, chains, max_steps=40)
-    b = _run(WorkerPool(lambda: (ENV,), 4, use_ray=False), unbatched, chains, max_steps=40)
+    b = _run(WorkerPool(lambda: (ENV,), 4, use_ray=False, groups=1), unbatched, chains, max_steps=40)
     assert a["chains"] == b["chains"]  # per chain: successes and each task's outcome and steps
     assert batched.sizes == unbatched.sizes and max(batched.sizes) == 4
     for x, y in zip(batched.actions, unbatched.actions, strict=True):

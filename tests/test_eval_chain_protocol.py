@@ -76,7 +76,8 @@ def test_policy_is_reset_before_the_first_prediction_of_every_instruction():
     assert logs[1] == [("turn_on_led", True, 12), ("open_drawer", True, 3)]
     # one reset per instruction started: 3 + 2, and only for the rows that started one
     assert out["metrics"]["eval/policy_resets"] == 5
-    assert policy.resets[0] == [True, True]
+    # two groups of one worker take turns: each chain's first prediction is a call of its own
+    assert policy.resets[:2] == [[True], [True]]
     assert sum(sum(r) for r in policy.resets) == 5 and all(any(r) for r in policy.resets)
     m = out["metrics"]
     assert m["eval/sr_1"] == 1.0 and m["eval/sr_2"] == 1.0 and m["eval/sr_3"] == 0.0

@@ -52,10 +52,11 @@ def test_a_trained_mdt_scores_the_same_with_1_and_2_workers(ray_local, tmp_path)
     base = [f"data.calvin.path={root}", *TINY]
     ckpt = train(finalize(load_config(None, base)), tmp_path / "run")
 
-    def chains(workers: int, driver_threads: int, batched: bool = False) -> list:
+    def chains(workers: int, driver_threads: int, batched: bool = False, groups: int = 2) -> list:
         torch.set_num_threads(driver_threads)  # what the process happens to have: must not matter
         cfg = finalize(load_config(None, base + EVAL + [f"eval.num_workers={workers}",
-                                                        f"eval.batched_inference={str(batched).lower()}"]))
+                                                        f"eval.batched_inference={str(batched).lower()}",
+                                                        f"eval.pipeline_groups={groups}"]))
         details = evaluate_checkpoint(ckpt, cfg)["details"]
         return [(d["chain"], d["successes"], d["log"], d["final_robot_obs"]) for d in details]
 
@@ -64,8 +65,8 @@ def test_a_trained_mdt_scores_the_same_with_1_and_2_workers(ray_local, tmp_path)
         one, two = chains(1, 2), chains(2, 1)
         assert one == two
         assert all(len(c[3]) == 15 for c in one)
-        # the control: batching the workers' rows into one call moves the last float bits,
-        # and the rollouts show it, which is what per-row inference prevents
-        assert chains(1, 1, batched=True) != chains(2, 1, batched=True)
+        # the control: batching the workers' rows into one call (one group) moves the last
+        # float bits, and the rollouts show it, which is what per-row inference prevents
+        assert chains(1, 1, batched=True) != chains(2, 1, batched=True, groups=1)
     finally:
         torch.set_num_threads(threads)

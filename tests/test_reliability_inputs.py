@@ -278,6 +278,7 @@ def test_stale_temp_dirs_of_killed_writes_go_and_step_dirs_get_the_umask(ckpt, t
     ("train.grad_clip=.nan", "train.grad_clip"), ("train.final_lr_factor=2", "train.final_lr_factor"),
     ("train.ema_power=0", "train.ema_power"), ("train.num_threads=-2", "train.num_threads"),
     ("eval.worker_threads=0", "eval.worker_threads"), ("eval.worker_cpus=-1", "eval.worker_cpus"),
+    ("eval.pipeline_groups=0", "eval.pipeline_groups"),
     ("tracking.connect_timeout_s=0", "tracking.connect_timeout_s"),
 ])
 def test_values_that_corrupt_training_are_refused_naming_the_key(item, key):

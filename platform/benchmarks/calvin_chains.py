@@ -54,7 +54,7 @@ def evaluate_chains(act_fn: ActFn, chunk_shape: tuple[int, int], cfg: Experiment
     n_workers = min(ev.num_workers, -(-ev.num_chains // k))
     pool = make_pool(lambda: (factory,), n_workers, k, use_ray=use_ray,
                      worker_cpus=ev.worker_cpus, max_restarts=ev.max_worker_restarts,
-                     worker_threads=ev.worker_threads)
+                     worker_threads=ev.worker_threads, groups=ev.pipeline_groups)
     try:
         envs = f" x {k} envs" if k > 1 else ""
         print(f"[eval] {len(chains)} {sequences} chains x {ev.chain_length} on {n_workers}{envs} {simulator} "

@@ -53,7 +53,8 @@ def evaluate(act_fn: ActFn, chunk_shape: tuple[int, int], cfg: ExperimentConfig,
     suite = check(cfg)
     out = run_libero(act_fn, chunk_shape, suite, ev.libero, ev.execute_steps, ev.num_workers,
                      ev.seed, use_ray, ev.worker_cpus, ev.max_worker_restarts,
-                     worker_threads=ev.worker_threads, envs_per_worker=ev.envs_per_worker)
+                     worker_threads=ev.worker_threads, envs_per_worker=ev.envs_per_worker,
+                     pipeline_groups=ev.pipeline_groups)
     return {"metrics": out["metrics"], "details": out["episodes"], "suite": out["suite"]}
 
 

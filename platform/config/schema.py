@@ -157,6 +157,10 @@ class EvalConfig(Extensible):
     # environments per actor: the policy steps all num_workers x envs_per_worker environments
     # with one batched forward per round (platform/eval/multi_env.py); 1 = one env per actor
     envs_per_worker: int = 1
+    # the actors step in this many turns: while one group's environments run their chunks,
+    # the policy acts for the next group, so inference and simulation overlap (1: every
+    # environment in one forward per round, the policy and the actors waiting on each other)
+    pipeline_groups: int = 2
     worker_cpus: float = 0.0  # CPUs each actor reserves; 0 lets actors share a trial's cores
     instructions: str = "val"  # val: CALVIN's held-out sentence per task; train: a training one
     seed: int = 0
@@ -191,7 +195,8 @@ class EvalConfig(Extensible):
         for name in ("num_chains", "chain_length", "max_steps_per_task", "execute_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("num_workers", "worker_threads", "inference_threads", "envs_per_worker"):
+        for name in ("num_workers", "worker_threads", "inference_threads", "envs_per_worker",
+                     "pipeline_groups"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.worker_cpus >= 0.0:

@@ -179,7 +179,7 @@ def summarize(details: list[dict], env_steps: int, wall_s: float, restarts: int,
 def run_libero(act_fn: ActFn, chunk_shape: tuple[int, int], suite: str, cfg: LiberoEvalConfig,
                execute_steps: int, num_workers: int, seed: int, use_ray: bool,
                worker_cpus: float = 0.0, max_restarts: int = 3, progress: bool = True,
-               worker_threads: int = 1, envs_per_worker: int = 1) -> dict:
+               worker_threads: int = 1, envs_per_worker: int = 1, pipeline_groups: int = 2) -> dict:
     """The whole protocol for one suite: build the pool, run, close; plain dict of results."""
     from platform.envs.libero import MAX_STEPS, canonical_suite, task_names
 
@@ -199,7 +199,7 @@ def run_libero(act_fn: ActFn, chunk_shape: tuple[int, int], suite: str, cfg: Lib
         init_ray()
     pool = make_pool(lambda: (suite, cfg.env), n, k, use_ray=use_ray, worker_cpus=worker_cpus,
                      max_restarts=max_restarts, worker_cls=LiberoWorker,
-                     worker_threads=worker_threads)
+                     worker_threads=worker_threads, groups=pipeline_groups)
     try:
         if progress:
             print(f"[eval] {suite}: {len(ids)} tasks x {cfg.rollouts_per_task} rollouts, "

@@ -39,27 +39,33 @@ class MultiEnvPool(WorkerPool):
 
     def __init__(self, make: Callable[[], tuple], n: int, use_ray: bool, envs_per_worker: int,
                  worker_cpus: float = 0.0, max_restarts: int = 3, worker_cls: type = ChainWorker,
-                 worker_threads: int = 1) -> None:
+                 worker_threads: int = 1, groups: int = 2) -> None:
         if envs_per_worker < 1:
             raise ValueError(f"envs_per_worker must be >= 1, got {envs_per_worker}")
         self.envs_per_worker = envs_per_worker
         super().__init__(lambda: (worker_cls, make(), envs_per_worker), n, use_ray, worker_cpus=worker_cpus,
-                         max_restarts=max_restarts, worker_cls=MultiEnvWorker, worker_threads=worker_threads)
+                         max_restarts=max_restarts, worker_cls=MultiEnvWorker, worker_threads=worker_threads,
+                         groups=groups)
 
     @property
     def n_slots(self) -> int:
         """Environments in the pool (the scheduler's workers)."""
         return len(self.workers) * self.envs_per_worker
 
-    def call(self, calls: list[tuple[int, str, tuple]]) -> tuple[dict[int, Any], list[int]]:
-        """Run `(slot, method, args)` calls, one `call_many` per actor, in parallel across actors;
-        return results per slot and the slots lost to a crashed (and replaced) actor."""
+    def submit(self, calls: list[tuple[int, str, tuple]]) -> Any:
+        """Start `(slot, method, args)` calls as one `call_many` per actor (actors in parallel)."""
         k = self.envs_per_worker
         per_actor: dict[int, list[tuple[int, tuple[int, str, tuple]]]] = {}
         for slot, method, args in calls:
             per_actor.setdefault(slot // k, []).append((slot, (slot % k, method, args)))
-        results, failed_actors = super().call(
-            [(a, "call_many", ([c for _, c in items],)) for a, items in per_actor.items()])
+        inner = super().submit([(a, "call_many", ([c for _, c in items],)) for a, items in per_actor.items()])
+        return per_actor, inner
+
+    def collect(self, pending: Any) -> tuple[dict[int, Any], list[int]]:
+        """Results per slot, and the slots lost to a crashed (and replaced) actor."""
+        per_actor, inner = pending
+        results, failed_actors = super().collect(inner)
+        k = self.envs_per_worker
         out = {slot: res for a, res_list in results.items()
                for (slot, _), res in zip(per_actor[a], res_list, strict=True)}
         failed = [a * k + e for a in failed_actors for e in range(k)]
@@ -68,13 +74,14 @@ class MultiEnvPool(WorkerPool):
 
 def make_pool(make: Callable[[], tuple], n_workers: int, envs_per_worker: int, use_ray: bool,
               worker_cpus: float = 0.0, max_restarts: int = 3, worker_cls: type = ChainWorker,
-              worker_threads: int = 1) -> WorkerPool:
-    """A pool of `n_workers` actors with `envs_per_worker` environments each (1: WorkerPool itself)."""
+              worker_threads: int = 1, groups: int = 2) -> WorkerPool:
+    """A pool of `n_workers` actors with `envs_per_worker` environments each (1: WorkerPool itself),
+    stepped in `groups` turns (eval.pipeline_groups)."""
+    kw = dict(worker_cpus=worker_cpus, max_restarts=max_restarts, worker_cls=worker_cls,
+              worker_threads=worker_threads, groups=groups)
     if envs_per_worker == 1:
-        return WorkerPool(make, n_workers, use_ray, worker_cpus=worker_cpus, max_restarts=max_restarts,
-                          worker_cls=worker_cls, worker_threads=worker_threads)
-    return MultiEnvPool(make, n_workers, use_ray, envs_per_worker, worker_cpus=worker_cpus,
-                        max_restarts=max_restarts, worker_cls=worker_cls, worker_threads=worker_threads)
+        return WorkerPool(make, n_workers, use_ray, **kw)
+    return MultiEnvPool(make, n_workers, use_ray, envs_per_worker, **kw)
 
 
 def pool_slots(pool: WorkerPool) -> int:

@@ -1,24 +1,29 @@
 """The one rollout scheduler: jobs (CALVIN chains, LIBERO episodes) on a pool of workers, with
-the policy's inference batched across every worker between rounds.
+the policy's inference batched across workers between rounds.
 
 A protocol describes its jobs through `Rollouts` (how a job starts on a worker, what the
 policy is told, what happens after each executed chunk); the scheduler owns everything else:
-which worker runs which job, one batched `act_fn` call per round for every environment in
-flight (several per actor with platform/eval/multi_env.py), one `run_chunk` round trip per
-actor per round, re-queueing the job of a worker that crashed (the pool replaces the
-worker), and progress lines. A protocol may also name calls that end a job on its worker
-(`end`, e.g. fetching a recorded chain's frames); a worker that crashes during them loses
-the job, which is re-queued and run again from its start. A job's sampler noise comes from its own seeded generator, and
-the policy runner acts on each row alone with a fixed thread count (`eval.inference_threads`,
+which worker runs which job, one batched `act_fn` call per round for every environment of a
+group in flight (several per actor with platform/eval/multi_env.py), one `run_chunk` round
+trip per actor per round, re-queueing the job of a worker that crashed (the pool replaces the
+worker), and progress lines. The actors form `eval.pipeline_groups` groups of whole actors
+that take turns: while one group's environments simulate their chunks, the policy acts for
+the next group in this process, so inference and simulation overlap (one group: every round
+waits for both in turn).
+
+A protocol may also name calls that end a job on its worker (`end`, e.g. fetching a recorded
+chain's frames); a worker that crashes during them loses the job, which is re-queued and run
+again from its start. A job's sampler noise comes from its own seeded generator, and the
+policy runner acts on each row alone with a fixed thread count (`eval.inference_threads`,
 `eval.batched_inference: false`), so results do not depend on which worker ran a job, on how
-many workers or environments per worker there are, or on what else was in the round
+many workers, environments per worker or groups there are, or on what else was in the round
 (`eval.batched_inference: true` runs the round as one forward: faster, equal up to float
-reduction order in batched matmuls).
-"""
+reduction order in batched matmuls)."""
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -138,10 +143,14 @@ def run_rollouts(jobs: list[Any], pool: WorkerPool, act_fn: ActFn, chunk_shape: 
         if crashed:
             assign(crashed)
 
-    assign(list(range(n_workers)))
-    last_print = time.time()
-    while slots:
-        active = sorted(slots)
+    group_of = pool.slot_group
+    inflight: deque[tuple[int, Any]] = deque()  # (group, its submitted run_chunk calls), oldest first
+
+    def launch(g: int) -> None:
+        """One batched act_fn call for group g's environments, then their chunks submitted."""
+        active = sorted(w for w in slots if group_of(w) == g)
+        if not active:
+            return
         first = slots[active[0]].obs
         obs = {k: np.stack([slots[w].obs[k] for w in active]) for k in first}
         texts = [rollouts.instruction(slots[w].state) for w in active]
@@ -153,11 +162,13 @@ def run_rollouts(jobs: list[Any], pool: WorkerPool, act_fn: ActFn, chunk_shape: 
         for w in active:
             slots[w].fresh = False
         chunks = act_fn(obs, texts, noise.astype(np.float32))
-        results, failed = pool.call([
+        inflight.append((g, pool.submit([
             (w, "run_chunk", (chunks[row][:execute_steps],
                               rollouts.chunk_steps(slots[w].state, execute_steps)))
-            for row, w in enumerate(active)])
-        requeue(failed)
+            for row, w in enumerate(active)])))
+
+    def settle(results: dict[int, Any]) -> None:
+        """Account the executed chunks; start new instructions, end finished jobs."""
         finished, next_calls = [], {}
         for w, (o, success, steps) in results.items():
             slot = slots[w]
@@ -183,9 +194,25 @@ def run_rollouts(jobs: list[Any], pool: WorkerPool, act_fn: ActFn, chunk_shape: 
             if w in slots:  # its end calls ran (a crash re-queued the job instead)
                 slot = slots.pop(w)
                 done[id(slot.job)] = slot.state
-        idle = [w for w in range(n_workers) if w not in slots]
+
+    # Groups take turns: while one group's environments execute their chunks in the actors, the
+    # policy acts for the next group in this process, so the driver's forward and the actors'
+    # simulation overlap (with one group, every round waits for both in turn).
+    assign(list(range(n_workers)))
+    for g in sorted({group_of(w) for w in slots}):
+        launch(g)
+    last_print = time.time()
+    while inflight:
+        g, pending = inflight.popleft()
+        results, failed = pool.collect(pending)
+        requeue(failed)
+        settle(results)
+        busy = {h for h, _ in inflight}  # an actor in flight takes no new calls
+        idle = [w for w in range(n_workers) if w not in slots and group_of(w) not in busy]
         if idle and queue:
             assign(idle)
+        for h in sorted({group_of(w) for w in slots} - busy):
+            launch(h)
         if progress and time.time() - last_print > 15:
             last_print = time.time()
             print(f"[eval] {len(done)}/{len(jobs)} {rollouts.noun} done, {counters['env_steps']} env "

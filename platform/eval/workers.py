@@ -128,10 +128,15 @@ class WorkerPool:
     """
 
     def __init__(self, make: Callable[[], Any], n: int, use_ray: bool, worker_cpus: float = 0.0,
-                 max_restarts: int = 3, worker_cls: type = ChainWorker, worker_threads: int = 1) -> None:
+                 max_restarts: int = 3, worker_cls: type = ChainWorker, worker_threads: int = 1,
+                 groups: int = 2) -> None:
         """`worker_threads`: the torch/OpenMP threads of each actor, whatever Ray reserves
-        (Ray sets OMP_NUM_THREADS from `worker_cpus`, so results would depend on it)."""
+        (Ray sets OMP_NUM_THREADS from `worker_cpus`, so results would depend on it).
+        `groups`: how many sets of whole actors the scheduler steps in turn (`slot_group`)."""
+        if groups < 1:
+            raise ValueError(f"groups must be >= 1, got {groups}")
         self.use_ray = use_ray
+        self.groups = groups
         self.worker_cls = worker_cls
         self.restarts_left = max_restarts
         self.restarts = 0
@@ -145,18 +150,33 @@ class WorkerPool:
         self._make = make
         self.workers = [self._new() for _ in range(n)]
 
+    def slot_group(self, slot: int) -> int:
+        """The group of a slot: its actor's index modulo the groups (never more than actors),
+        so the environments of one actor are always in the same group."""
+        return (slot // getattr(self, "envs_per_worker", 1)) % min(self.groups, len(self.workers))
+
     def _new(self):
         return self._actor_cls.remote(*self._make()) if self.use_ray else self.worker_cls(*self._make())
 
     def call(self, calls: list[tuple[int, str, tuple]]) -> tuple[dict[int, Any], list[int]]:
         """Run `(worker, method, args)` calls in parallel; return results and restarted workers."""
+        return self.collect(self.submit(calls))
+
+    def submit(self, calls: list[tuple[int, str, tuple]]) -> Any:
+        """Start the calls (Ray: in the actors, now; in-process: deferred to `collect`); at most
+        one call per worker."""
         if not self.use_ray:
-            return {w: getattr(self.workers[w], m)(*a) for w, m, a in calls}, []
+            return list(calls)
+        return {w: getattr(self.workers[w], m).remote(*a) for w, m, a in calls}
+
+    def collect(self, pending: Any) -> tuple[dict[int, Any], list[int]]:
+        """Wait for submitted calls; their results and the workers that crashed (replaced)."""
+        if not self.use_ray:
+            return {w: getattr(self.workers[w], m)(*a) for w, m, a in pending}, []
         import ray
 
-        futures = {w: getattr(self.workers[w], m).remote(*a) for w, m, a in calls}
         results, failed = {}, []
-        for w, fut in futures.items():
+        for w, fut in pending.items():
             try:
                 results[w] = ray.get(fut)
             except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError):

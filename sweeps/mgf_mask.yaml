@@ -4,6 +4,6 @@ description: MGF masking ratio ablation (paper Tab. masking rate)
 base: configs/playtable_smoke.yaml
 metric: {name: eval/avg_len, mode: max}
 cpu_per_trial: 0.66   # three one-thread smoke trials share a 2-core laptop; --cpu-per-trial changes it
-search: {algorithm: grid, seeds: [0]}   # one seed: about half an hour on 2 cores (results/default_sweep.md); --seeds 0,1,2 for intervals over seeds too
+search: {algorithm: grid, seeds: [0]}   # one seed: 18 min on 2 quiet cores (results/default_sweep.md); --seeds 0,1,2 for intervals over seeds too
 params:
   model.mgf.mask_ratio: {grid: [0.5, 0.75, 1.0]}

@@ -7,9 +7,7 @@ PY="${PYTHON:-python3}"
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
-# --no-compile: byte-compiling every installed module was a large part of setup; Python
-# compiles the modules a run imports on first use instead
-PIP=(.venv/bin/python -m pip install -q --no-compile)
+PIP=(.venv/bin/python -m pip install -q)
 "${PIP[@]}" --upgrade pip
 # torch first and pinned: a bare `torch` requirement would pull a multi-GB CUDA build.
 "${PIP[@]}" "torch==2.13.0"

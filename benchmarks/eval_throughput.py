@@ -117,8 +117,8 @@ def main() -> None:
             cpm, act = chains_per_min(runner, env, w, k, args.chains, args.max_steps, groups=g)
             rates[(w, k, g)].append(cpm)
             counts[(w, k, g)] = act
+    first = workers[0]
     for w, k, g in settings:
-        first = workers[0]
         base = statistics.median(rates[(first, k, min(g, first))]) / first
         cpm = statistics.median(rates[(w, k, g)])
         c = counts[(w, k, g)]

@@ -5,8 +5,8 @@ play table), with today's defaults against the settings before the fast path, in
                                      [--settings defaults,before,envs4,lockstep]
 
 "before": model.fast.precompute=false, train.fused_adamw=false and eval.pipeline_groups=1, the
-defaults of the fast path that reach the smoke preset (its goal encoder is a trained ResNet, so no frozen cache
-applies; channels_last was already on); "envs4": today's defaults with eval.envs_per_worker=4;
+defaults of the fast path that reach the smoke preset (its goal encoder is a trained ResNet,
+so no frozen cache applies; channels_last was already on); "envs4": today's defaults with eval.envs_per_worker=4;
 "lockstep": today's defaults with eval.pipeline_groups=1 (the actors and the policy wait on
 each other, as before the groups took turns).
 Settings alternate within each repetition (median of --reps); each trains from scratch in a

@@ -127,6 +127,8 @@ class WorkerPool:
     which worker restarted so it can rerun that worker's chain from the start.
     """
 
+    envs_per_worker = 1  # environments per actor (platform/eval/multi_env.py has several)
+
     def __init__(self, make: Callable[[], Any], n: int, use_ray: bool, worker_cpus: float = 0.0,
                  max_restarts: int = 3, worker_cls: type = ChainWorker, worker_threads: int = 1,
                  groups: int = 2) -> None:
@@ -153,7 +155,7 @@ class WorkerPool:
     def slot_group(self, slot: int) -> int:
         """The group of a slot: its actor's index modulo the groups (never more than actors),
         so the environments of one actor are always in the same group."""
-        return (slot // getattr(self, "envs_per_worker", 1)) % min(self.groups, len(self.workers))
+        return (slot // self.envs_per_worker) % min(self.groups, len(self.workers))
 
     def _new(self):
         return self._actor_cls.remote(*self._make()) if self.use_ray else self.worker_cls(*self._make())

@@ -18,7 +18,8 @@ the same whatever the weights.
   (fast.precompute=false).
 - fast: this project's defaults: goal embeddings from the per-frame cache (their reading is
   the data target's business, benchmarks/frozen_caches.py), fused passes, fused AdamW, sentence
-  embeddings cached, encoder once per chunk, decoder work precomputed per chunk; `--compile`
+  embeddings cached, encoder once per chunk, decoder work precomputed per chunk, the
+  transformer's large linear layers on oneDNN-packed weights (CPU, fp32); `--compile`
   adds torch.compile; on a GPU, bf16 autocast and CUDA graphs for sampling.
 - baseline "before": this project's path before the fast path existed (no caches or
   precompute, foreach AdamW), printed beside the naive one so both gains are visible.
@@ -191,6 +192,7 @@ def run_switches(cfgs: dict, device: torch.device, b: int, w: int, r: int) -> No
     lat_ref = predict(base_pol, 1, device)
     lat_cases = {
         "fast.precompute (true vs false)": dataclasses.replace(fast.fast, precompute=False),
+        "fast.packed_linear (true vs false)": dataclasses.replace(fast.fast, packed_linear=False),
         "fast.channels_last (true vs false)": dataclasses.replace(fast.fast, channels_last=False),
         "cache_encoder (true vs false)": None,
     }

@@ -126,6 +126,10 @@ class FastPathConfig:
     # to the fixed context with the q and output projections folded in, computed once per chunk
     # instead of at every denoising step (they depend only on sigma or on the context)
     precompute: bool = True
+    # with precompute, on the CPU in fp32 without compile: the transformer's linear layers of at
+    # least 512 x 512 weights run oneDNN on weights reordered once (models/fastpath.py,
+    # PACK_MIN_WEIGHTS); smaller ones, where oneDNN's call overhead loses, stay on MKL
+    packed_linear: bool = True
     # ResNet weights and activations in channels-last memory (faster mkldnn convolutions on CPU)
     channels_last: bool = True
     # torch.compile of the encoders and the decoder step: "off", or a compile mode ("default",
@@ -138,7 +142,8 @@ class FastPathConfig:
     # bf16 units it is slower)
     inference_dtype: str = "float32"
 
-    EVAL_TIME_FIELDS: ClassVar[tuple[str, ...]] = ("precompute", "compile", "cuda_graphs", "inference_dtype")
+    EVAL_TIME_FIELDS: ClassVar[tuple[str, ...]] = ("precompute", "packed_linear", "compile", "cuda_graphs",
+                                                  "inference_dtype")
 
     def __post_init__(self) -> None:
         check_choice(self, "fast", "compile", ("off", "default", "reduce-overhead", "max-autotune-no-cudagraphs"))

@@ -10,11 +10,15 @@ tests/test_fast_path.py (CPU) and benchmarks/gpu_check.py (GPU) check that the o
   replayed (FastPathConfig.cuda_graphs). The samplers never read the device inside the loop
   (models/diffusion/sampling.py), which is what makes the capture possible.
 - `compiled`: torch.compile of a module or method (FastPathConfig.compile), once per owner.
+- `packed_linears`: a copy of a module whose large linear layers run oneDNN on weights reordered
+  once (FastPathConfig.packed_linear); `packs_linears` says when that applies.
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
+import weakref
 from collections.abc import Callable, Iterator
 from dataclasses import astuple, dataclass
 from typing import Any
@@ -67,6 +71,81 @@ def prepared_net(tf: nn.Module, context: torch.Tensor, compile_mode: str = "off"
         return net_i
 
     return prepare
+
+
+# Linear layers with at least this many weights are packed. Below it oneDNN's call overhead
+# (20-35 us) loses to MKL: x0.42-0.92 for the 128-wide smoke layers, x1.00-1.02 at 512 x 512,
+# x1.06-1.25 at 2048 x 512 (`python -m benchmarks.packed_linear`, one AVX2 core).
+PACK_MIN_WEIGHTS = 512 * 512
+
+
+def packs_linears(fast: FastPathConfig, x: torch.Tensor) -> bool:
+    """Whether fast.packed_linear applies to inputs like `x`: fp32 on the CPU, eager, no autograd,
+    no autocast, and a torch built with oneDNN."""
+    return (fast.packed_linear and fast.compile == "off" and x.device.type == "cpu"
+            and x.dtype == torch.float32 and not torch.is_grad_enabled()
+            and not torch.is_autocast_enabled("cpu") and torch.backends.mkldnn.is_available())
+
+
+class PackedLinear(nn.Module):
+    """An nn.Linear's function on oneDNN with its weight reordered once into oneDNN's blocked
+    layout: each call then skips MKL's per-call packing, which dominates at a decoder step's
+    10 rows. It keeps the original `weight` and `bias` (shared, not copied), so code that reads
+    them (Attention.fold_context) still works; inference only (no autograd through the op)."""
+
+    def __init__(self, linear: nn.Linear) -> None:
+        super().__init__()
+        self.in_features, self.out_features = linear.in_features, linear.out_features
+        self.weight = linear.weight
+        self.bias = linear.bias
+        with torch.no_grad():
+            self._packed = torch.ops.mkldnn._reorder_linear_weight(linear.weight.detach())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., in_features) -> (..., out_features), as the nn.Linear it packs."""
+        bias = None if self.bias is None else self.bias.detach()
+        return torch.ops.mkldnn._linear_pointwise(x, self._packed, bias, "none", [], "")
+
+
+def _is_large(m: nn.Module) -> bool:
+    """Whether `m` is an nn.Linear worth packing (PACK_MIN_WEIGHTS)."""
+    return isinstance(m, nn.Linear) and m.weight.numel() >= PACK_MIN_WEIGHTS
+
+
+def _packed_copy(m: nn.Module) -> nn.Module:
+    """`m` with its large linears replaced by PackedLinear: copies only the modules on the way
+    to one; every other submodule, parameter and buffer is shared with `m`."""
+    if _is_large(m):
+        return PackedLinear(m)
+    if not any(_is_large(sub) for sub in m.modules()):
+        return m
+    out = copy.copy(m)  # a new __dict__; its _parameters and _buffers dicts stay shared
+    out._modules = {name: (None if child is None else _packed_copy(child)) for name, child in m._modules.items()}
+    return out
+
+
+# module -> (weights key, packed copy). Kept outside the module so that a policy stays picklable
+# and deep-copyable (oneDNN's opaque tensors have no storage); weak, so it dies with the module.
+_PACKED: weakref.WeakKeyDictionary[nn.Module, tuple[tuple, nn.Module]] = weakref.WeakKeyDictionary()
+
+
+def packed_linears(module: nn.Module) -> nn.Module:
+    """`module` with its linear layers of at least PACK_MIN_WEIGHTS weights on oneDNN packed
+    weights (PackedLinear); `module` itself when it has none. The copy is cached and rebuilt
+    when any of those weights changes storage or is updated in place (an optimiser step,
+    load_state_dict, .to()) and when a submodule's train/eval mode changes."""
+    mods = list(module.modules())
+    large = [m.weight for m in mods if _is_large(m)]
+    if not large:
+        return module
+    # the copied modules hold their own `training` flags: a mode change rebuilds too
+    key = (tuple(m.training for m in mods), tuple((w.data_ptr(), w._version, w.device, w.dtype) for w in large))
+    hit = _PACKED.get(module)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    packed = _packed_copy(module)
+    _PACKED[module] = (key, packed)
+    return packed
 
 
 @dataclass
@@ -129,4 +208,5 @@ def _capture(cfg: Any, tf: nn.Module, context: torch.Tensor, noise: torch.Tensor
     return _Graph(graph, ctx_buf, noise_buf, out)
 
 
-__all__ = ["inference_autocast", "compiled", "prepared_net", "graphed_sample"]
+__all__ = ["inference_autocast", "compiled", "prepared_net", "graphed_sample", "PACK_MIN_WEIGHTS",
+           "packs_linears", "PackedLinear", "packed_linears"]

@@ -48,7 +48,8 @@ def test_precomputed_decoder_work_gives_the_plain_samplers_actions(sampler: str,
                                                                    sampling_steps=4))
     plain, fast = _pair(MDTPolicy, cfg, precompute=True)
     for b in (1, 3):
-        assert torch.allclose(_act(plain, b), _act(fast, b), rtol=0, atol=1e-5)  # rounding only
+        # rounding only; Heun's corrector amplifies it (7.9e-5 at B=3 on an AVX-512 EPYC core)
+        assert torch.allclose(_act(plain, b), _act(fast, b), rtol=0, atol=2e-4)
 
 
 @pytest.mark.parametrize("variant", ["mdtv", "encoder_free", "noise_token", "authors_quirks"])
@@ -67,6 +68,89 @@ def test_precompute_agrees_for_mdtv_and_the_decoder_ablations(variant: str) -> N
     plain, fast = _pair(make, cfg, precompute=True)
     assert torch.allclose(_act(plain), _act(fast), rtol=0, atol=1e-5)
     assert torch.allclose(_act(plain, image_goal=True), _act(fast, image_goal=True), rtol=0, atol=1e-5)
+
+
+def _packing_pair(monkeypatch, make=MDTPolicy, cfg=None):
+    """Plain and packed policies of a tiny config, every linear of the transformer packed (the
+    threshold lowered to 1), adaLN-Zero off so that the gated paths carry signal."""
+    import models.fastpath as fastpath
+
+    monkeypatch.setattr(fastpath, "PACK_MIN_WEIGHTS", 1)
+    cfg = cfg or tiny_config()
+    cfg = dataclasses.replace(cfg, transformer=dataclasses.replace(cfg.transformer, adaln_zero_init=False))
+    unpacked, packed = _pair(make, cfg, precompute=True, packed_linear=False)
+    packed.cfg = dataclasses.replace(packed.cfg, fast=FastPathConfig(precompute=True, packed_linear=True))
+    unpacked.load_state_dict(packed.state_dict())
+    return unpacked, packed
+
+
+@pytest.mark.parametrize("variant", ["mdt", "mdtv"])
+def test_packed_linears_give_the_unpacked_actions(monkeypatch, variant: str) -> None:
+    from models.fastpath import _PACKED, PackedLinear, packed_linears
+
+    make, cfg = (MDTVPolicy, tiny_mdtv_config()) if variant == "mdtv" else (MDTPolicy, tiny_config())
+    unpacked, packed = _packing_pair(monkeypatch, make, cfg)
+    for b in (1, 3):
+        assert torch.allclose(_act(unpacked, b), _act(packed, b), rtol=0, atol=1e-5)  # rounding only
+    assert packed.transformer in _PACKED and unpacked.transformer not in _PACKED  # the switch acted
+    assert torch.allclose(_act(unpacked, image_goal=True), _act(packed, image_goal=True), rtol=0, atol=1e-5)
+    copy = packed_linears(packed.transformer)
+    assert copy is not packed.transformer
+    assert not any(type(m) is torch.nn.Linear for m in copy.modules())  # every linear went packed
+    assert any(isinstance(m, PackedLinear) for m in copy.modules())
+    # the policy itself is untouched: plain nn.Linear modules, the same state_dict keys
+    assert not any(isinstance(m, PackedLinear) for m in packed.modules())
+    assert packed.state_dict().keys() == unpacked.state_dict().keys()
+    assert copy.action_out.weight is packed.transformer.action_out.weight  # shared, not copied
+
+
+def test_packed_actions_follow_weight_updates_and_loads(monkeypatch) -> None:
+    unpacked, packed = _packing_pair(monkeypatch)
+    before = _act(packed)
+    with torch.no_grad():  # an optimiser step updates the weights in place: same storage
+        for p in packed.transformer.parameters():
+            p.mul_(1.5)
+    unpacked.load_state_dict(packed.state_dict())
+    after = _act(packed)
+    assert not torch.allclose(before, after, atol=1e-3)
+    assert torch.allclose(_act(unpacked), after, rtol=0, atol=1e-5)
+    torch.manual_seed(7)
+    other = MDTPolicy(packed.cfg).eval()
+    packed.load_state_dict(other.state_dict())
+    unpacked.load_state_dict(other.state_dict())
+    assert torch.allclose(_act(unpacked), _act(packed), rtol=0, atol=1e-5)
+
+
+def test_a_packed_policy_pickles_and_acts_the_same(monkeypatch) -> None:
+    import pickle
+
+    _, packed = _packing_pair(monkeypatch)
+    first = _act(packed)  # builds the packed copy
+    again = pickle.loads(pickle.dumps(packed))
+    assert torch.equal(_act(again), first)
+
+
+def test_packing_applies_only_to_fp32_eager_inference_on_the_cpu(monkeypatch) -> None:
+    import models.fastpath as fastpath
+    from models.fastpath import packed_linears, packs_linears
+
+    fast, x = FastPathConfig(), torch.zeros(2, 3)
+    with torch.no_grad():
+        assert packs_linears(fast, x)
+        assert not packs_linears(FastPathConfig(packed_linear=False), x)
+        assert not packs_linears(FastPathConfig(compile="default"), x)
+        assert not packs_linears(fast, x.bfloat16())
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert not packs_linears(fast, x)
+    assert not packs_linears(fast, x)  # autograd on: training or a gradient through the actions
+    tf = MDTPolicy(tiny_config()).transformer
+    assert packed_linears(tf) is tf  # no layer reaches 512 x 512: nothing is packed
+    monkeypatch.setattr(fastpath, "PACK_MIN_WEIGHTS", 1)
+    tf.eval()
+    copy = packed_linears(tf)
+    assert copy is not tf and packed_linears(tf) is copy  # cached
+    tf.train()
+    assert packed_linears(tf) is not copy  # a mode change rebuilds
 
 
 class NoDeviceRead(torch.Tensor):
@@ -124,8 +208,8 @@ def test_fast_switches_apply_at_evaluation_except_the_memory_format() -> None:
     from platform.evaluate import eval_time_keys
 
     keys = eval_time_keys(tiny_config())
-    assert {"model.fast.precompute", "model.fast.compile", "model.fast.cuda_graphs",
-            "model.fast.inference_dtype"} <= keys
+    assert {"model.fast.precompute", "model.fast.packed_linear", "model.fast.compile",
+            "model.fast.cuda_graphs", "model.fast.inference_dtype"} <= keys
     assert "model.fast.channels_last" not in keys
     with pytest.raises(ValueError, match="fast.compile"):
         FastPathConfig(compile="fastest")

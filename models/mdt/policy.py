@@ -276,15 +276,11 @@ class MDTPolicy(CameraProprioPolicy):
 
     def _sample(self, goal_tok: torch.Tensor, obs_tok: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """The sampling loop from the goal and state tokens: plain, precomputed or graph-replayed."""
-        tf, fast = self.transformer, self.cfg.fast
+        tf = self.transformer
         if self.cfg.cache_encoder and not tf.encoder_needs_noise:
+            if self.cfg.fast.precompute and not self.training:  # folded attention has no dropout
+                return self._sample_prepared(goal_tok, obs_tok, noise)
             context = tf.encode(goal_tok, obs_tok)
-            if fast.precompute and not self.training:  # folded attention has no dropout
-                from models.fastpath import graphed_sample, prepared_net
-
-                if fast.cuda_graphs and context.is_cuda:
-                    return graphed_sample(self, context, noise)
-                return sample_actions_prepared(self.cfg.diffusion, prepared_net(tf, context, fast.compile), noise)
 
             def net(x_in: torch.Tensor, c_noise: torch.Tensor) -> torch.Tensor:
                 return tf.decode(x_in, c_noise, context)
@@ -294,6 +290,18 @@ class MDTPolicy(CameraProprioPolicy):
                 return tf.decode(x_in, c_noise, tf.encode(goal_tok, obs_tok, c_noise))
 
         return sample_actions(self.cfg.diffusion, net, noise)
+
+    def _sample_prepared(self, goal_tok: torch.Tensor, obs_tok: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """The encoder once, then the decoder with its per-chunk work done once (fast.precompute),
+        both through oneDNN-packed large linears where fast.packed_linear applies."""
+        from models.fastpath import graphed_sample, packed_linears, packs_linears, prepared_net
+
+        fast = self.cfg.fast
+        tf = packed_linears(self.transformer) if packs_linears(fast, obs_tok) else self.transformer
+        context = tf.encode(goal_tok, obs_tok)
+        if fast.cuda_graphs and context.is_cuda:
+            return graphed_sample(self, context, noise)
+        return sample_actions_prepared(self.cfg.diffusion, prepared_net(tf, context, fast.compile), noise)
 
     def reset(self) -> None:
         """No per-episode state: instruction embeddings are deterministic and stay cached."""

@@ -40,9 +40,21 @@ def code_version(mark_dirty: bool = False) -> str:
         return "unknown"
 
 
+def cpu_model() -> str:
+    """The CPU's model name (`/proc/cpuinfo` on Linux, else what the OS reports, else `unknown`)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return std_platform.processor() or "unknown"
+
+
 def machine() -> str:
-    """`2 cores, Linux x86_64, Python 3.11.7` (what the timing was measured on)."""
-    return (f"{os.cpu_count()} cores, {std_platform.system()} {std_platform.machine()}, "
+    """`2 cores (AMD EPYC), Linux x86_64, Python 3.11.7`: what the timing was measured on. The CPU
+    is named because one-seed results move with float rounding, which differs between CPUs."""
+    return (f"{os.cpu_count()} cores ({cpu_model()}), {std_platform.system()} {std_platform.machine()}, "
             f"Python {std_platform.python_version()}")
 
 

@@ -155,8 +155,10 @@ def register_champion(tracker: Tracker, name: str, run_id: str, checkpoint: str 
 
 def download_model(uri: str, tracking_uri: str, cache: str | Path) -> Path:
     """Fetch a registered checkpoint (`models:/<name>@<alias>`, `models:/<name>/<version>`)
-    into `cache/<store digest>/<name>/v<version>` (kept: a version never changes, an alias is
-    resolved each time; the store's digest keeps two stores' version 1 apart); returns the checkpoint directory that `load_policy` reads."""
+    into `cache/<store digest>/<name>/v<version>-<run id>` (kept: a version never changes, an
+    alias is resolved each time; the store's digest keeps two stores' version 1 apart, the run id
+    a store recreated at the same URI, e.g. after deleting mlflow.db); returns the checkpoint
+    directory that `load_policy` reads."""
     import shutil
 
     import mlflow
@@ -173,7 +175,7 @@ def download_model(uri: str, tracking_uri: str, cache: str | Path) -> Path:
                                 f"({type(err).__name__}: {str(err)[:200]}); expected "
                                 f"models:/<name>@{CHAMPION} or models:/<name>/<version>") from None
     store = hashlib.sha1(tracking_uri.encode()).hexdigest()[:8]
-    dest = Path(cache) / store / name / f"v{version.version}"
+    dest = Path(cache) / store / name / f"v{version.version}-{(version.run_id or 'norun')[:12]}"
     if not (dest / "policy.pt").is_file():
         tmp = dest.with_name(dest.name + ".part")
         shutil.rmtree(tmp, ignore_errors=True)

@@ -190,3 +190,22 @@ def test_mlflow_ui_shows_the_runs_table_the_child_runs_and_the_parents_results(t
             assert name in dom["parent_results"], name
         assert "cla=on" in dom["parent_table"] and "cla=off" in dom["parent_table"]
         assert all((SHOTS / f"{n}.png").stat().st_size > 10_000 for n in pages)
+
+
+def test_a_store_recreated_at_the_same_uri_never_gets_the_old_stores_download(tmp_path, _migrated_mlflow_db):
+    from platform.dashboard import download_model, register_champion
+    from platform.tracking import Tracker
+
+    db = tmp_path / "mlflow.db"
+    uri = f"sqlite:///{db}"
+    got = []
+    for i in range(2):  # mlflow.db deleted and trained again: version 1 of the same name, new weights
+        shutil.copy(_migrated_mlflow_db, db)
+        ckpt = tmp_path / f"ckpt{i}"
+        ckpt.mkdir()
+        (ckpt / "policy.pt").write_bytes(f"weights {i}".encode())
+        (ckpt / "config.yaml").write_text(f"seed: {i}\n")
+        tracker = Tracker(uri, "recreated")
+        assert register_champion(tracker, "m", tracker.start_run("r"), ckpt) == 1
+        got.append((download_model("models:/m@champion", uri, tmp_path / "cache") / "policy.pt").read_bytes())
+    assert got == [b"weights 0", b"weights 1"]

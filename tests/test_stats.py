@@ -124,3 +124,15 @@ def test_a_single_seed_never_reads_as_certainty():
     e = stats.estimate([_bernoulli(0.25, 20, 11)])
     assert e.hi - e.lo > 0.3  # 20 chains: the interval is wide, not "± 0.000"
     assert stats.fmt_estimate(e).startswith("0.250 [0.")
+
+
+@pytest.mark.parametrize("seeds", [1, 2])
+def test_a_one_seed_table_says_its_verdicts_compare_trained_policies_not_settings(seeds):
+    from platform.sweep.results import build_table, format_table
+
+    rows = [{"params": {"m": m}, "seed": s, "units": {"eval/avg_len": list(_bernoulli(p, 40, 10 * s + i) * 5)}}
+            for i, (m, p) in enumerate(((0.5, 0.2), (0.75, 0.8))) for s in range(seeds)]
+    table = build_table(rows, ["m"], ["eval/avg_len"], "eval/avg_len", "max", {"m": 0.75}, counts=("eval/avg_len",))
+    text = format_table(table, ["eval/avg_len"])
+    assert f"| {40 * seeds} ({seeds} x 40) |" in text and "worse" in text
+    assert ("With one training seed per setting" in text) == (seeds == 1)

@@ -146,6 +146,13 @@ def notes(table: dict) -> str:
         else:
             text += (f" No setting's {short} varied, so the detectable difference cannot be "
                      f"sized: evaluate more chains or seeds.")
+        if max((len(e["seeds"]) for e in table["settings"]), default=0) == 1:
+            # the permutation test holds each trained policy fixed (platform/stats.py), so with
+            # one seed nothing of training's own noise is in p
+            text += (" With one training seed per setting, p and the verdicts compare these "
+                     "trained policies on these chains only: training noise (another seed, or "
+                     "another CPU's float rounding) is not in them, so they do not yet compare "
+                     "the settings; add seeds (`search.seeds`) for that.")
     return text
 
 

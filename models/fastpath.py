@@ -73,9 +73,11 @@ def prepared_net(tf: nn.Module, context: torch.Tensor, compile_mode: str = "off"
     return prepare
 
 
-# Linear layers with at least this many weights are packed. Below it oneDNN's call overhead
-# (20-35 us) loses to MKL: x0.42-0.92 for the 128-wide smoke layers, x1.00-1.02 at 512 x 512,
-# x1.06-1.25 at 2048 x 512 (`python -m benchmarks.packed_linear`, one AVX2 core).
+# Linear layers with at least this many weights are packed (`python -m benchmarks.packed_linear`,
+# one core, 10 rows). Below it oneDNN's call overhead (20-35 us) can lose to MKL: the smoke
+# preset's 128-wide attention layers x0.61-0.81 on an AVX-512 EPYC (x0.42-0.92 on an AVX2 one),
+# its decoder step's four layers 120 against 108 us; the paper's 512-wide layers gain x1.6-2.7
+# there (x1.00-1.25 on the AVX2 core).
 PACK_MIN_WEIGHTS = 512 * 512
 
 

@@ -71,17 +71,15 @@ def test_precompute_agrees_for_mdtv_and_the_decoder_ablations(variant: str) -> N
 
 
 def _packing_pair(monkeypatch, make=MDTPolicy, cfg=None):
-    """Plain and packed policies of a tiny config, every linear of the transformer packed (the
-    threshold lowered to 1), adaLN-Zero off so that the gated paths carry signal."""
+    """The plain path (precompute off) and a policy with the same weights on precompute and
+    packing, every linear of the transformer packed (the threshold lowered to 1), adaLN-Zero off
+    so that the gated paths carry signal."""
     import models.fastpath as fastpath
 
     monkeypatch.setattr(fastpath, "PACK_MIN_WEIGHTS", 1)
     cfg = cfg or tiny_config()
     cfg = dataclasses.replace(cfg, transformer=dataclasses.replace(cfg.transformer, adaln_zero_init=False))
-    unpacked, packed = _pair(make, cfg, precompute=True, packed_linear=False)
-    packed.cfg = dataclasses.replace(packed.cfg, fast=FastPathConfig(precompute=True, packed_linear=True))
-    unpacked.load_state_dict(packed.state_dict())
-    return unpacked, packed
+    return _pair(make, cfg, precompute=True, packed_linear=True)
 
 
 @pytest.mark.parametrize("variant", ["mdt", "mdtv"])

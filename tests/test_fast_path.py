@@ -14,7 +14,7 @@ from models.config import FastPathConfig
 from models.diffusion.action_diffusion import sample_actions_prepared, sampling_sigmas
 from models.diffusion.config import DiffusionConfig
 from models.diffusion.sampling import SAMPLERS, SCHEDULES, sample
-from models.encoders.resnet import ResNet18
+from models.encoders.resnet import ResNet18, preprocess_images, random_shift, shift_uint8
 from models.mdt.mdtv import MDTVPolicy
 from models.mdt.policy import MDTPolicy
 from models.policy import Goal
@@ -271,3 +271,95 @@ def test_dataloader_workers_make_each_step_once_and_in_order() -> None:
     loader = torch.utils.data.DataLoader(StepBatches(_Steps(), 3, 11), batch_size=None, num_workers=2,
                                          prefetch_factor=2)
     assert [int(b.vis.obs.rgb_static[0, 0, 0, 0]) for b in loader] == list(range(3, 11))
+
+
+@pytest.mark.parametrize(("size", "pad"), [(32, 2), (24, 3), (96, 4), (64, 3)])
+def test_shifting_the_raw_pixels_gives_the_normalised_shift_bit_for_bit(size: int, pad: int) -> None:
+    x = torch.randint(0, 256, (5, size, size, 3), dtype=torch.uint8)
+    torch.manual_seed(7)
+    before = random_shift(preprocess_images(x), pad)
+    torch.manual_seed(7)
+    after = preprocess_images(shift_uint8(x, pad))
+    assert torch.equal(before, after)
+    assert after.is_contiguous(memory_format=torch.channels_last)  # what the convolutions take
+    assert shift_uint8(x, 0) is x
+    with pytest.raises(ValueError, match="uint8"):
+        shift_uint8(x.float(), pad)
+
+
+def _old_image(self, images, size, pad):
+    """CameraProprioPolicy._image before the raw-pixel shift: normalise, then shift."""
+    x = preprocess_images(images.to(self.robot_obs_mean.device), size)
+    return random_shift(x, pad) if self.training else x
+
+
+def _loss_and_grads(pol, batch):
+    torch.manual_seed(3)
+    pol.zero_grad()
+    loss, _ = pol.compute_loss(batch)
+    loss.backward()
+    return loss.detach(), [p.grad.clone() for p in pol.parameters() if p.grad is not None]
+
+
+@pytest.mark.parametrize("policy", ["mdt", "mdtv", "mt_act", "distill_d"])
+def test_policies_train_on_the_raw_pixel_shift_exactly_as_before(monkeypatch, policy: str) -> None:
+    from models.distill_d.policy import DistillDPolicy
+    from models.mt_act.policy import MTACTPolicy
+    from models.policy import CameraProprioPolicy
+    from tests import test_baselines
+
+    make, cfg, batch_of = {
+        "mdt": (MDTPolicy, tiny_config(), make_play_batch),
+        "mdtv": (MDTVPolicy, tiny_mdtv_config(), make_play_batch),
+        "mt_act": (MTACTPolicy, test_baselines.tiny_act(), test_baselines.make_play_batch),
+        "distill_d": (DistillDPolicy, test_baselines.tiny_dd(), test_baselines.make_play_batch),
+    }[policy]
+    torch.manual_seed(0)
+    pol = make(cfg).train()
+    batch = batch_of(cfg, 3)
+    loss, grads = _loss_and_grads(pol, batch)
+    monkeypatch.setattr(CameraProprioPolicy, "_image", _old_image)
+    old_loss, old_grads = _loss_and_grads(pol, batch)
+    assert torch.equal(loss, old_loss)
+    assert len(grads) == len(old_grads) > 0
+    assert all(torch.equal(a, b) for a, b in zip(grads, old_grads, strict=True))
+
+
+def test_keep_freed_memory_stops_refaulting_freed_blocks() -> None:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    # a fresh process, since the allocator policy is process-wide: 100 rounds of the
+    # MGF loss's kind of arithmetic on a (64, 36, 768) tensor, three 7 MB temporaries a round
+    probe = (
+        "import resource, sys, torch\n"
+        "from models.fastpath import keep_freed_memory\n"
+        "kept = keep_freed_memory() if sys.argv[1] == 'keep' else False\n"
+        "x = torch.ones(64, 36, 768)\n"
+        "f = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "for _ in range(100):\n"
+        "    y = (x - x.mean(-1, keepdim=True)) * 2.0\n"
+        "    z = (y ** 2).sum()\n"
+        "    del y, z\n"
+        "print(kept, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f)\n"
+    )
+    repo = Path(__file__).resolve().parents[1]
+    res = subprocess.run([sys.executable, "-c", probe, "keep"], capture_output=True, text=True, check=True, cwd=repo)
+    kept, faults = res.stdout.split()
+    if kept != "True":
+        pytest.skip("not glibc: keep_freed_memory() has nothing to set")
+    pages = 64 * 36 * 768 * 4 // 4096  # of one temporary
+    # kept, the heap grows once to the three temporaries and is reused: 5,284 faults measured.
+    # glibc's default unmaps and remaps them: 15,550 to 513,567 over three runs of this probe
+    # with "default" for "keep" (the allocator's own dynamic thresholds make it vary)
+    assert int(faults) < 2 * 3 * pages
+
+
+def test_train_malloc_takes_keep_or_default_and_names_a_bad_value() -> None:
+    from platform.config import ConfigError, load_config
+
+    assert load_config("configs/playtable_smoke.yaml", []).train.malloc == "keep"
+    assert load_config("configs/playtable_smoke.yaml", ["train.malloc=default"]).train.malloc == "default"
+    with pytest.raises(ConfigError, match=r"train\.malloc.*'never'"):
+        load_config("configs/playtable_smoke.yaml", ["train.malloc=never"])

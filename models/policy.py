@@ -201,9 +201,14 @@ class CameraProprioPolicy(Policy):
 
     def _image(self, images: torch.Tensor, size: int, pad: int) -> torch.Tensor:
         """uint8 (B, H, W, 3) -> normalised (B, 3, size, size), random-shifted in training only."""
-        from models.encoders.resnet import preprocess_images, random_shift
+        from models.encoders.resnet import preprocess_images, random_shift, shift_uint8
 
-        x = preprocess_images(images.to(self.robot_obs_mean.device), size)
+        images = images.to(self.robot_obs_mean.device)
+        if self.training and pad > 0 and images.dtype == torch.uint8 and images.shape[1:3] == (size, size):
+            # shifting the raw pixels first is the same result at a fraction of the cost; its
+            # output is channels-last, where random_shift's was contiguous NCHW
+            return preprocess_images(shift_uint8(images, pad), size)
+        x = preprocess_images(images, size)
         return random_shift(x, pad) if self.training else x
 
     def _norm_robot_obs(self, robot_obs: torch.Tensor | None) -> torch.Tensor:

@@ -48,9 +48,37 @@ def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
     b, _, h, w = images.shape
     # replicate-pad is ~4x faster on contiguous NCHW than on channels-last memory
     padded = F.pad(images.contiguous(), (pad, pad, pad, pad), mode="replicate")
-    offsets = per_sample(lambda k, gen: torch.randint(0, 2 * pad + 1, (k, 2), generator=gen), b).tolist()
+    offsets = shift_offsets(b, pad).tolist()
     # per-image slicing is several times faster on CPU than one gather with index tensors
     return torch.stack([padded[i, :, y : y + h, x : x + w] for i, (y, x) in enumerate(offsets)])
+
+
+def shift_offsets(b: int, pad: int) -> torch.Tensor:
+    """random_shift's per-image crop offsets (B, 2) as (y, x) in [0, 2 * pad] (CPU int64)."""
+    return per_sample(lambda k, gen: torch.randint(0, 2 * pad + 1, (k, 2), generator=gen), b)
+
+
+def shift_uint8(images: torch.Tensor, pad: int) -> torch.Tensor:
+    """random_shift on raw uint8 (B, H, W, 3) images, before normalisation.
+
+    The same random offsets and the same pixels, so preprocess_images(shift_uint8(x, pad))
+    equals random_shift(preprocess_images(x), pad) bit for bit (normalising is per pixel), while
+    moving a quarter of the bytes and leaving the normalised result in the channels-last memory
+    the convolutions take (tests/test_fast_path.py; benchmarks/raw_shift.py times it).
+    """
+    if pad <= 0:
+        return images
+    if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"shift_uint8 takes uint8 (B, H, W, 3) images, got {images.dtype} {tuple(images.shape)}")
+    b, h, w, _ = images.shape
+    off = shift_offsets(b, pad).to(images.device)
+    # output pixel r of image i is padded row off_y + r, i.e. source row off_y + r - pad clamped
+    # to the image (replicate padding); likewise for columns
+    rows = (torch.arange(h, device=images.device) + off[:, :1] - pad).clamp_(0, h - 1)
+    cols = (torch.arange(w, device=images.device) + off[:, 1:] - pad).clamp_(0, w - 1)
+    # two row/column gathers per image: on a CPU, 2-3x faster than one batched gather with
+    # broadcast index tensors, which indexes every pixel separately
+    return torch.stack([images[i].index_select(0, rows[i]).index_select(1, cols[i]) for i in range(b)])
 
 
 def group_norm(channels: int) -> nn.GroupNorm:
@@ -144,4 +172,4 @@ class ResNet18(nn.Module):
         return self.head(self.pool(self.layers(self.stem(x))))
 
 
-__all__ = ["IMAGE_MEAN", "IMAGE_STD", "preprocess_images", "random_shift", "ResNet18"]
+__all__ = ["IMAGE_MEAN", "IMAGE_STD", "preprocess_images", "random_shift", "shift_uint8", "ResNet18"]

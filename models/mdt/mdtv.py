@@ -285,6 +285,8 @@ class MDTVPolicy(MDTPolicy):
         x = self._image(images, size, pad)
         s = self.token_encoder.image_size
         if x.shape[-1] != s or x.shape[-2] != s:
+            if self.training and pad > 0:  # the NCHW input a shifted image always gave: the
+                x = x.contiguous()  # antialiased resize rounds differently per memory layout
             x = F.interpolate(x, size=(s, s), mode="bilinear", align_corners=False, antialias=True)
         return x
 

@@ -1,7 +1,7 @@
 """The random shift on raw uint8 pixels (today) against shifting the normalised float images (before),
 on the smoke preset's training step (B=32+32, one thread: a default-sweep trial's step).
 
-    python -m benchmarks.raw_shift [--reps 9] [--batch 32] [--threads 1] [--malloc keep|default]
+    python -m benchmarks.raw_shift [--reps 21] [--batch 32] [--threads 1]
 
 Both arms train the same policy on the same batch, alternately in this process; they compute
 the same numbers bit for bit (tests/test_fast_path.py). The step includes the three shifted
@@ -17,7 +17,6 @@ import torch
 
 from benchmarks.mdt_speed import load_average, paired_medians, train_step_fn
 from models.encoders.resnet import preprocess_images, random_shift
-from models.fastpath import keep_freed_memory
 from models.mdt.config import smoke_config
 from models.policy import CameraProprioPolicy
 
@@ -31,15 +30,11 @@ def normalise_then_shift(self: CameraProprioPolicy, images: torch.Tensor, size: 
 def main() -> None:
     """Time the training step with each image path and print the ratio."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--reps", type=int, default=9)
+    ap.add_argument("--reps", type=int, default=21)
     ap.add_argument("--batch", type=int, default=32, help="windows per dataset (B + B)")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--malloc", choices=["keep", "default"], default="keep",
-                    help="the allocator both arms run under (train.malloc; a trial's default: keep)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    if args.malloc == "keep":
-        keep_freed_memory()
     print(f"load average before: {load_average()}")
     today = CameraProprioPolicy._image
     step = train_step_fn(smoke_config(), args.batch, torch.device("cpu"))
@@ -52,7 +47,7 @@ def main() -> None:
             CameraProprioPolicy._image = today
 
     t_before, t_today = paired_medians(before, step, torch.device("cpu"), warmup=2, reps=args.reps)
-    print(f"smoke training step, B={args.batch}+{args.batch}, {args.threads} thread(s), malloc {args.malloc}: "
+    print(f"smoke training step, B={args.batch}+{args.batch}, {args.threads} thread(s): "
           f"normalise then shift {1000 * t_before:.0f} ms, raw-pixel shift {1000 * t_today:.0f} ms, "
           f"x{t_before / t_today:.2f}")
     print(f"load average after: {load_average()}")

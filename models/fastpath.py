@@ -12,16 +12,12 @@ tests/test_fast_path.py (CPU) and benchmarks/gpu_check.py (GPU) check that the o
 - `compiled`: torch.compile of a module or method (FastPathConfig.compile), once per owner.
 - `packed_linears`: a copy of a module whose large linear layers run oneDNN on weights reordered
   once (FastPathConfig.packed_linear); `packs_linears` says when that applies.
-- `keep_freed_memory`: glibc's allocator keeps freed tensor memory for the next step instead of
-  returning it to the kernel and page-faulting it back (train.malloc, platform/train.py).
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
-import ctypes
-import sys
 import weakref
 from collections.abc import Callable, Iterator
 from dataclasses import astuple, dataclass
@@ -32,34 +28,6 @@ from torch import nn
 
 from models.config import FastPathConfig
 from models.diffusion.action_diffusion import sample_actions_prepared, sampling_sigmas
-
-# glibc's mallopt parameters (malloc.h) and the largest mmap threshold it accepts on 64-bit
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-MMAP_THRESHOLD_MAX = 32 * 2**20
-_TRIM_NEVER = 2**31 - 1  # a C int: the heap top is returned to the kernel only past 2 GiB free
-_KEPT: list[bool] = []
-
-
-def keep_freed_memory() -> bool:
-    """Make this process's glibc malloc keep freed blocks up to 32 MiB for reuse; True if set.
-
-    By default glibc serves blocks of >= 128 KiB (rising with use) by mmap and gives them back at
-    free, and trims the heap top, so each training step's fresh activations fault their pages in
-    again: a smoke step (64 windows, tensors of 1-7 MB) spent a fifth of its time so
-    (`python -m benchmarks.malloc`). Numerics are untouched; the cost is that the process
-    keeps its peak heap. Not glibc (musl, macOS): nothing happens and it returns False.
-    """
-    if _KEPT:
-        return _KEPT[0]
-    ok = False
-    if sys.platform.startswith("linux"):
-        try:
-            mallopt = ctypes.CDLL(None).mallopt  # absent outside glibc
-            ok = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX)) and bool(mallopt(_M_TRIM_THRESHOLD, _TRIM_NEVER))
-        except (OSError, AttributeError):
-            ok = False
-    _KEPT.append(ok)
-    return ok
 
 
 @contextlib.contextmanager

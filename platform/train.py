@@ -149,10 +149,6 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: Metri
 
     if cfg.train.num_threads > 0:
         torch.set_num_threads(cfg.train.num_threads)
-    if cfg.train.malloc == "keep":
-        from models.fastpath import keep_freed_memory
-
-        keep_freed_memory()  # process-wide, from here on: this process trains
     run_dir.mkdir(parents=True, exist_ok=True)
     config_yaml = dump_yaml(cfg)
     if ddp is None or ddp.rank == 0:  # the run directory is rank 0's to write

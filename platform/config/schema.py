@@ -92,10 +92,6 @@ class TrainConfig:
     # AdamW as one fused kernel (CPU and CUDA): same update, about 2x faster on 88 M parameters
     # on a CPU (benchmarks/perf_targets.py --switches); false: torch's default implementation
     fused_adamw: bool = True
-    # "keep": glibc malloc keeps freed blocks up to 32 MiB for the next step instead of
-    # unmapping them and faulting fresh pages in (models/fastpath.py: keep_freed_memory; same
-    # numbers, benchmarks/malloc.py); "default": glibc's own policy
-    malloc: str = "keep"
     accelerator: str = "auto"
     precision: str = "32-true"
     grad_clip: float = 1.0
@@ -135,8 +131,6 @@ class TrainConfig:
         ):
             if not (ok and math.isfinite(getattr(self, name))):
                 raise ValueError(f"{name} {why}, got {getattr(self, name)}")
-        if self.malloc not in ("keep", "default"):
-            raise ValueError(f"malloc must be 'keep' or 'default', got {self.malloc!r}")
         if self.pin_memory not in ("auto", "on", "off"):
             raise ValueError(f"pin_memory must be 'auto', 'on' or 'off', got {self.pin_memory!r}")
         if self.gpu_num_workers < 0 or self.prefetch_factor < 1:

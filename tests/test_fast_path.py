@@ -287,12 +287,6 @@ def test_shifting_the_raw_pixels_gives_the_normalised_shift_bit_for_bit(size: in
         shift_uint8(x.float(), pad)
 
 
-def _old_image(self, images, size, pad):
-    """CameraProprioPolicy._image before the raw-pixel shift: normalise, then shift."""
-    x = preprocess_images(images.to(self.robot_obs_mean.device), size)
-    return random_shift(x, pad) if self.training else x
-
-
 def _loss_and_grads(pol, batch):
     torch.manual_seed(3)
     pol.zero_grad()
@@ -303,6 +297,7 @@ def _loss_and_grads(pol, batch):
 
 @pytest.mark.parametrize("policy", ["mdt", "mdtv", "mt_act", "distill_d"])
 def test_policies_train_on_the_raw_pixel_shift_exactly_as_before(monkeypatch, policy: str) -> None:
+    from benchmarks.raw_shift import normalise_then_shift
     from models.distill_d.policy import DistillDPolicy
     from models.mt_act.policy import MTACTPolicy
     from models.policy import CameraProprioPolicy
@@ -318,7 +313,7 @@ def test_policies_train_on_the_raw_pixel_shift_exactly_as_before(monkeypatch, po
     pol = make(cfg).train()
     batch = batch_of(cfg, 3)
     loss, grads = _loss_and_grads(pol, batch)
-    monkeypatch.setattr(CameraProprioPolicy, "_image", _old_image)
+    monkeypatch.setattr(CameraProprioPolicy, "_image", normalise_then_shift)
     old_loss, old_grads = _loss_and_grads(pol, batch)
     assert torch.equal(loss, old_loss)
     assert len(grads) == len(old_grads) > 0

@@ -44,17 +44,7 @@ from platform.checkpoint import write_checkpoint
 from platform.data.batching import shard_batch
 from platform.module import NonFiniteError, PolicyModule, StepBatches, to_play_batch
 from platform.tracking_buffer import MetricsJournal
-
-DDP_DIR = "ddp"  # inside the run directory: the rank-0 journal and the record of each start
-JOURNAL = "metrics.jsonl"
-STARTS = "starts.jsonl"
-NONFINITE = "nonfinite.json"
-EMA_DIGESTS = "ema_digests.json"
-
-
-def ddp_dir(run_dir: Path) -> Path:
-    """Where a data-parallel run keeps its rank-0 journal and records."""
-    return Path(run_dir) / DDP_DIR
+from platform.train_ray import EMA_DIGESTS, JOURNAL, NONFINITE, STARTS, ddp_dir
 
 
 def rank_seed(seed: int, step: int, rank: int) -> int:
@@ -74,18 +64,6 @@ class RankJournal(MetricsJournal):
     def log_metrics(self, metrics: dict[str, Any], step: int) -> None:
         """Append what is new at `step` (NaN and inf kept)."""
         self.append(metrics, step)
-
-
-def read_records(path: Path, offset: int = 0) -> tuple[list[dict], int]:
-    """The complete journal lines after byte `offset`, and the offset after them."""
-    if not Path(path).is_file():
-        return [], offset
-    with open(path, "rb") as f:
-        f.seek(offset)
-        data = f.read()
-    end = data.rfind(b"\n") + 1  # a line still being written waits for the next call
-    records = [json.loads(line) for line in data[:end].splitlines() if line.strip()]
-    return records, offset + end
 
 
 class ShardedStepBatches(StepBatches):

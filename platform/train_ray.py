@@ -33,10 +33,34 @@ from pathlib import Path
 from platform.config import ExperimentConfig, dump_yaml
 
 # torch, lightning and ray are imported inside the functions: the sweep driver sizes its trials
-# with gang_resources and needs none of them
+# with gang_resources and needs none of them. The process that starts the gang never imports
+# lightning (platform.module, platform.ddp) either: only the workers train, and importing it
+# costs 5-7 s of CPU here (torchmetrics alone pulls in scipy.signal, transformers, matplotlib)
 
 RAY_BOOKKEEPING = ("checkpoint_manager_snapshot.json",)  # Ray Train V2's state in the experiment dir
 FOLLOW_S = 0.5  # how often the driver looks at rank 0's journal
+DDP_DIR = "ddp"  # inside the run directory: the rank-0 journal and the record of each start
+JOURNAL = "metrics.jsonl"
+STARTS = "starts.jsonl"
+NONFINITE = "nonfinite.json"
+EMA_DIGESTS = "ema_digests.json"
+
+
+def ddp_dir(run_dir: Path) -> Path:
+    """Where a data-parallel run keeps its rank-0 journal and records."""
+    return Path(run_dir) / DDP_DIR
+
+
+def read_records(path: Path, offset: int = 0) -> tuple[list[dict], int]:
+    """The complete journal lines after byte `offset`, and the offset after them."""
+    if not Path(path).is_file():
+        return [], offset
+    with open(path, "rb") as f:
+        f.seek(offset)
+        data = f.read()
+    end = data.rfind(b"\n") + 1  # a line still being written waits for the next call
+    records = [json.loads(line) for line in data[:end].splitlines() if line.strip()]
+    return records, offset + end
 
 
 def worker_resources(cfg: ExperimentConfig) -> dict[str, float]:
@@ -79,8 +103,6 @@ def fit_on_ray(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: C
 
     from platform.checkpoint import latest_checkpoint
     from platform.cluster import init_ray
-    from platform.ddp import JOURNAL, NONFINITE, ddp_dir, read_records
-    from platform.module import NonFiniteError
 
     init_ray()  # a local Ray, or the cluster of --ray-address / RAY_ADDRESS
     _check_v2()
@@ -135,6 +157,8 @@ def fit_on_ray(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: C
     if "error" in outcome:
         raise outcome["error"]
     if (folder / NONFINITE).is_file():  # recorded by rank 0; its metrics came through the journal
+        from platform.module import NonFiniteError  # lightning: only on this path
+
         bad = json.loads((folder / NONFINITE).read_text())
         raise NonFiniteError(bad["step"], bad["what"], bad["metrics"])
     final = latest_checkpoint(run_dir / "checkpoints")

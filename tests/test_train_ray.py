@@ -181,6 +181,37 @@ def _assert_same_weights(a: dict, b: dict) -> float:
     return worst
 
 
+def test_the_process_that_starts_a_gang_never_imports_lightning():
+    """Only the workers train: the driver (a sweep trial, `platform.train`) imports what
+    `train` and `fit_on_ray` import, except on the NaN path, and that must not pull in lightning
+    (5-7 s of CPU per process here). The imports are read from the functions themselves."""
+    import ast
+    import subprocess
+    import sys
+
+    import platform.train as train_mod
+    import platform.train_ray as train_ray
+
+    wanted = {"platform.train", "platform.train_ray"}
+    for mod, fn in ((train_mod, "train"), (train_ray, "fit_on_ray")):
+        tree = ast.parse(Path(mod.__file__).read_text())
+        (node,) = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == fn]
+        branches = {id(x) for n in ast.walk(node) if isinstance(n, ast.If) for x in ast.walk(n)}
+        for n in ast.walk(node):  # imports under an `if` (the NaN branch) may need lightning
+            if isinstance(n, ast.ImportFrom) and id(n) not in branches:
+                wanted.add(n.module)
+            elif isinstance(n, ast.Import) and id(n) not in branches:
+                wanted.update(a.name for a in n.names)
+    assert {"ray.train.torch", "platform.checkpoint", "platform.cluster"} <= wanted
+    code = ("import importlib, sys\n"
+            f"for m in {sorted(wanted)!r}: importlib.import_module(m)\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('lightning', 'pytorch_lightning')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "[]", out.stdout[-500:]
+
+
 @pytest.mark.slow
 def test_two_workers_equal_one_survive_a_killed_worker_and_resume_on_one(calvin, tmp_path, mlflow_uri, ray_local):
     from mlflow.tracking import MlflowClient

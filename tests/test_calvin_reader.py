@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import pickle
+import re
 import shutil
 from pathlib import Path
 
@@ -278,6 +279,31 @@ def test_crashed_cache_build_leaves_nothing_that_is_used(split, tmp_path, monkey
     d = CalvinDataset(CalvinDataConfig(path=str(split["root"]), cache_dir=str(cache_dir)))
     t = split["training"]["segments"][1][1] - T + 1
     assert decode_frame_id(d.sample(t, np.random.default_rng(0))[K.RGB_STATIC]) == t
+
+
+def _cache_bytes(cache_dir: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(cache_dir.iterdir())}
+
+
+def test_a_conversion_split_over_processes_writes_the_same_cache_and_names_a_bad_frame(
+        split, ds, tmp_path, monkeypatch, capsys):
+    # 290 frames over 3 spawned processes (a conversion of >= 2,000 frames per process on this
+    # many cores does that by itself), against the module's one-process build
+    monkeypatch.setattr(cache_mod, "FRAMES_PER_PROCESS", 1)
+    monkeypatch.setattr(cache_mod.os, "sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
+    many = CalvinDataset(CalvinDataConfig(path=str(split["root"]), cache_dir=str(tmp_path / "many"),
+                                          cache_workers=3))
+    assert "with 3 processes" in capsys.readouterr().err
+    assert _cache_bytes(tmp_path / "many") == _cache_bytes(ds._cache.cache_dir)  # byte for byte
+    t = split["training"]["segments"][2][0]
+    assert decode_frame_id(many.sample(t, np.random.default_rng(0))[K.RGB_STATIC]) == t
+
+    root = copy_split(split, tmp_path)
+    bad = root / "training" / f"episode_{split['training']['segments'][2][1] - 3:07d}.npz"  # last chunk
+    bad.write_bytes(bad.read_bytes()[:200])  # a truncated copy
+    with pytest.raises(CalvinFormatError, match=re.escape(str(bad)) + ".*not a readable npz"):
+        CalvinDataset(CalvinDataConfig(path=str(root), cache_dir=str(tmp_path / "c"), cache_workers=3))
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".c")) == [".c.lock"]
 
 
 def test_temp_dir_of_a_killed_build_is_ignored_and_removed(split, tmp_path):

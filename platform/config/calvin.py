@@ -43,7 +43,7 @@ class CalvinDataConfig:
     use_cache: bool = True  # read from the memory-mapped cache (False: one npz per frame)
     cache_dir: str = ""  # "" = <path>/.cache_<split>
     cache_progress_every: int = 10_000  # print conversion progress every N frames
-    cache_workers: int = 4  # reader threads for the one-time conversion
+    cache_workers: int = 4  # at most this many processes for the one-time conversion (one per usable core, >= 2,000 frames each); also threads that stat the files
 
     def __post_init__(self) -> None:
         modes = GOAL_OFFSET_MODES

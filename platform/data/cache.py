@@ -256,6 +256,19 @@ def _remove_stale_temp_dirs(cache_dir: Path) -> None:
             pass
 
 
+FRAMES_PER_PROCESS = 2_000  # a conversion smaller than this per process is not worth a spawn (~0.5 s)
+
+
+def conversion_processes(n: int, workers: int) -> int:
+    """How many processes convert `n` frames: up to `workers`, no more than the usable cores,
+    and at least FRAMES_PER_PROCESS frames each; 1 converts in this process."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(int(workers), cores, n // FRAMES_PER_PROCESS))
+
+
 def _build(
     tmp: Path,
     frame_ids: np.ndarray,
@@ -264,40 +277,70 @@ def _build(
     workers: int,
     log: Callable[[str], None],
 ) -> dict[str, list[int]]:
-    """Convert the frames into one memory map per key; returns the arrays' shapes."""
+    """Convert the frames into one memory map per key; returns the arrays' shapes.
+
+    Reading an npz is mostly Python work that holds the GIL, so reader threads made it slower,
+    for stored and for deflated npz alike (`python -m benchmarks.frame_cache`; README, "The
+    frame-cache conversion"). A small conversion reads in this process,
+    one frame after the other; a large one splits the rows over `conversion_processes` spawned
+    processes, each writing its own rows of the same memory maps. The arrays are the same byte
+    for byte either way (tested)."""
     n = len(frame_ids)
     first = load_frame(path_of(int(frame_ids[0])), CACHE_KEYS)
     shapes = {k: list(v.shape) for k, v in first.items()}
     per_frame = sum(v.nbytes for v in first.values())
-    log(f"[calvin cache] converting {n} frames ({per_frame * n / 2**30:.2f} GiB) into {tmp.parent}")
-    maps = {
-        k: np.lib.format.open_memmap(
-            tmp / f"{k}.npy", mode="w+", dtype=v.dtype, shape=(n, *v.shape)
-        )
-        for k, v in first.items()
-    }
+    procs = conversion_processes(n, workers)
+    log(f"[calvin cache] converting {n} frames ({per_frame * n / 2**30:.2f} GiB) into {tmp.parent}"
+        + (f" with {procs} processes" if procs > 1 else ""))
+    for k, v in first.items():
+        np.lib.format.open_memmap(tmp / f"{k}.npy", mode="w+", dtype=v.dtype, shape=(n, *v.shape)).flush()
+    paths = [str(path_of(int(f))) for f in frame_ids]
+    t0, done, shown = time.monotonic(), 0, 0
 
-    def read(i: int) -> tuple[int, dict[str, np.ndarray]]:
-        return i, load_frame(path_of(int(frame_ids[i])), CACHE_KEYS)
+    def progress(count: int) -> None:
+        nonlocal done, shown
+        done += count
+        if done // progress_every > shown // progress_every or done == n:
+            shown = done
+            rate = done / max(time.monotonic() - t0, 1e-9)
+            log(f"[calvin cache] {done}/{n} frames ({rate:.0f} frames/s)")
 
-    t0 = time.monotonic()
-    chunk = max(64, workers * 16)
-    with ThreadPoolExecutor(max(1, workers)) as pool:  # zlib and file reads release the GIL
-        for lo in range(0, n, chunk):
-            for i, frame in pool.map(read, range(lo, min(n, lo + chunk))):
-                for k, v in frame.items():
-                    if list(v.shape) != shapes[k]:
-                        raise CalvinFormatError(
-                            f"{path_of(int(frame_ids[i]))}: key {k!r} has shape {v.shape}, "
-                            f"first frame has {tuple(shapes[k])}"
-                        )
-                    maps[k][i] = v
-                done = i + 1
-                if done % progress_every == 0 or done == n:
-                    rate = done / max(time.monotonic() - t0, 1e-9)
-                    log(f"[calvin cache] {done}/{n} frames ({rate:.0f} frames/s)")
-    for m in maps.values():
-        m.flush()
-    del maps
+    if procs == 1:
+        for lo in range(0, n, 256):
+            progress(_convert_rows(str(tmp), shapes, lo, paths[lo:lo + 256]))
+    else:
+        import multiprocessing
+        from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+
+        # enough chunks to balance the processes and show progress, few enough to cost nothing
+        step = max(256, min(4096, -(-n // (procs * 8))))
+        # spawn, not fork: the caller may be a Ray worker or hold threads (Lightning, gRPC)
+        with ProcessPoolExecutor(procs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            pending = {pool.submit(_convert_rows, str(tmp), shapes, lo, paths[lo:lo + step]): lo
+                       for lo in range(0, n, step)}
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_EXCEPTION)
+                for fut in finished:
+                    del pending[fut]
+                    if fut.exception() is not None:  # the first bad frame stops the build
+                        for other in pending:
+                            other.cancel()
+                        raise fut.exception()
+                    progress(fut.result())
     np.save(tmp / "frame_ids.npy", frame_ids)
     return {"frame_ids": [n], **{k: [n, *shape] for k, shape in shapes.items()}}
+
+
+def _convert_rows(tmp: str, shapes: dict[str, list[int]], lo: int, paths: list[str]) -> int:
+    """Read the frames `paths` into rows lo, lo+1, ... of the memory maps in `tmp` (opened
+    r+, so concurrent processes each write their own rows); returns how many."""
+    maps = {k: np.load(Path(tmp) / f"{k}.npy", mmap_mode="r+") for k in shapes}
+    for i, path in enumerate(paths):
+        for k, v in load_frame(Path(path), CACHE_KEYS).items():
+            if list(v.shape) != shapes[k]:
+                raise CalvinFormatError(f"{path}: key {k!r} has shape {v.shape}, first frame has "
+                                        f"{tuple(shapes[k])}")
+            maps[k][lo + i] = v
+    for m in maps.values():
+        m.flush()
+    return len(paths)

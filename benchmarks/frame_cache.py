@@ -11,7 +11,7 @@ Without --split it writes a synthetic split in the official CALVIN layout (224 p
 px gripper, depth and tactile too; tests/fixtures/calvin_official.py), stored or, with
 --compressed, deflated like np.savez_compressed. With --split it converts the first --frames
 files of that folder (e.g. a play-table collection, `data/playtable_*/training`). Each
-repetition converts with both settings, alternating, into fresh temp folders; the page cache
+repetition converts with all three, one after the other, into fresh temp folders; the page cache
 is warm for both (the files are read once before timing).
 """
 
@@ -58,10 +58,12 @@ def before(ids: np.ndarray, files: dict[int, Path], out: Path, threads: int) -> 
     first = C.load_frame(files[int(ids[0])], C.CACHE_KEYS)
     maps = {k: np.lib.format.open_memmap(out / f"{k}.npy", mode="w+", dtype=v.dtype, shape=(len(ids), *v.shape))
             for k, v in first.items()}
+    def read(i: int) -> tuple[int, dict[str, np.ndarray]]:
+        return i, C.load_frame(files[int(ids[i])], C.CACHE_KEYS)
+
     chunk = max(64, threads * 16)
     with ThreadPoolExecutor(threads) as pool:
         for lo in range(0, len(ids), chunk):
-            read = lambda i: (i, C.load_frame(files[int(ids[i])], C.CACHE_KEYS))  # noqa: E731
             for i, frame in pool.map(read, range(lo, min(len(ids), lo + chunk))):
                 for k, v in frame.items():
                     maps[k][i] = v
@@ -87,12 +89,12 @@ def convert(ids: np.ndarray, files: dict[int, Path], out: Path, threads: int, pr
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Print frames/s of both settings and their ratio (median over repetitions)."""
+    """Print frames/s of the three settings and their ratios to before (medians over repetitions)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--split", type=Path, default=None)
     ap.add_argument("--frames", type=int, default=6000)
     ap.add_argument("--processes", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=4, help="reader threads of the one-process path")
+    ap.add_argument("--threads", type=int, default=4, help="reader threads of the path before")
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--compressed", action="store_true")
     args = ap.parse_args(argv)
@@ -104,7 +106,7 @@ def main(argv: list[str] | None = None) -> None:
         split = args.split or _synthetic(td / "calvin", args.frames, args.compressed)
         ids, files = _frames(split, args.frames)
         for i in ids:
-            files[int(i)].read_bytes()  # warm the page cache for both settings
+            files[int(i)].read_bytes()  # warm the page cache for every setting
         settings = {"before": 0, "one": 1, "many": args.processes}
         times: dict[str, list[float]] = {name: [] for name in settings}
         ref = None
@@ -131,6 +133,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"  {label:38s} {n / med[name]:6.0f} frames/s ({med[name]:5.1f} s)  "
                   f"x{med['before'] / med[name]:.2f} against before")
         print("  every array identical in every conversion: yes")
+
 
 if __name__ == "__main__":
     main()

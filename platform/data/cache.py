@@ -310,7 +310,7 @@ def _build(
             progress(_convert_rows(str(tmp), shapes, lo, paths[lo:lo + 256]))
     else:
         import multiprocessing
-        from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
         # enough chunks to balance the processes and show progress, few enough to cost nothing
         step = max(256, min(4096, -(-n // (procs * 8))))
@@ -319,7 +319,7 @@ def _build(
             pending = {pool.submit(_convert_rows, str(tmp), shapes, lo, paths[lo:lo + step]): lo
                        for lo in range(0, n, step)}
             while pending:
-                finished, _ = wait(pending, return_when=FIRST_EXCEPTION)
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in finished:
                     del pending[fut]
                     if fut.exception() is not None:  # the first bad frame stops the build

@@ -34,6 +34,16 @@ def local_store_uri() -> str:
     return f"sqlite:///{PROJECT_ROOT / 'mlflow.db'}"
 
 
+def local_artifact_location(uri: str) -> str | None:
+    """Where a new experiment of the store `uri` keeps its artifacts: `mlartifacts/` beside a
+    SQLite file (for the default store, the repository's), else None: MLflow's own default,
+    inside a file store, or wherever a server puts them."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    db = Path(uri.removeprefix("sqlite:///").split("?", 1)[0])
+    return (db.resolve().parent / "mlartifacts").as_uri()
+
+
 def check_reachable(uri: str, timeout_s: float = 5.0) -> None:
     """Raise TrackingUnavailable unless an http(s) tracking server answers within `timeout_s`
     (any HTTP answer counts; other stores are local files and need no check)."""
@@ -80,10 +90,10 @@ class Tracker:
         self.client = MlflowClient(tracking_uri=uri)
         found = self.client.get_experiment_by_name(experiment)
         if found is None:
-            location = None
-            if uri.startswith("sqlite:") or uri.startswith("file:") or "://" not in uri:
-                # Keep artifacts beside a local store instead of wherever the process runs.
-                location = (PROJECT_ROOT / "mlartifacts").as_uri()
+            # beside the store, not where the process runs: a store in a temp dir (a test)
+            # or on a shared disk (a Ray cluster, whose workers run in a copy of the checkout)
+            # keeps its artifacts with it
+            location = local_artifact_location(uri)
             try:
                 self.experiment_id = self.client.create_experiment(
                     experiment, artifact_location=location, tags={EXPERIMENT_KIND_TAG: MODEL_TRAINING}

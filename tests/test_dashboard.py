@@ -209,3 +209,21 @@ def test_a_store_recreated_at_the_same_uri_never_gets_the_old_stores_download(tm
         assert register_champion(tracker, "m", tracker.start_run("r"), ckpt) == 1
         got.append((download_model("models:/m@champion", uri, tmp_path / "cache") / "policy.pt").read_bytes())
     assert got == [b"weights 0", b"weights 1"]
+
+
+def test_a_sqlite_store_keeps_its_artifacts_beside_its_file(tmp_path):
+    """Not in the checkout's mlartifacts/ (where tests used to leave hundreds of run folders,
+    and where a Ray worker's copy of the checkout would lose them); the default store's are."""
+    from platform.paths import PROJECT_ROOT
+    from platform.tracking import Tracker, local_artifact_location, local_store_uri
+
+    (tmp_path / "store").mkdir()
+    tracker = Tracker(f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}", "beside")
+    exp = tracker.client.get_experiment(tracker.experiment_id)
+    assert exp.artifact_location == (tmp_path / "store" / "mlartifacts").as_uri()
+    run_id = tracker.start_run("r")
+    (tmp_path / "note.txt").write_text("kept")
+    tracker.log_artifact(run_id, tmp_path / "note.txt")
+    assert [p.read_text() for p in (tmp_path / "store" / "mlartifacts").rglob("note.txt")] == ["kept"]
+    assert local_artifact_location(local_store_uri()) == (PROJECT_ROOT / "mlartifacts").as_uri()
+    assert local_artifact_location("http://127.0.0.1:5000") is None  # the server decides

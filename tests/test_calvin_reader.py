@@ -287,8 +287,8 @@ def _cache_bytes(cache_dir: Path) -> dict[str, bytes]:
 
 def test_a_conversion_split_over_processes_writes_the_same_cache_and_names_a_bad_frame(
         split, ds, tmp_path, monkeypatch, capsys):
-    # 290 frames over 3 spawned processes (a conversion of >= 2,000 frames per process on this
-    # many cores does that by itself), against the module's one-process build
+    # 290 frames in chunks of 256 over 3 spawned processes (a conversion of >= 2,000 frames per
+    # process on this many cores does that by itself), against the module's one-process build
     monkeypatch.setattr(cache_mod, "FRAMES_PER_PROCESS", 1)
     monkeypatch.setattr(cache_mod.os, "sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
     many = CalvinDataset(CalvinDataConfig(path=str(split["root"]), cache_dir=str(tmp_path / "many"),

@@ -75,17 +75,12 @@ def before(ids: np.ndarray, files: dict[int, Path], out: Path, threads: int) -> 
 def convert(ids: np.ndarray, files: dict[int, Path], out: Path, threads: int, processes: int) -> float:
     """Seconds to convert `ids` into `out`: processes 0 = before (`threads` reader threads),
     1 = platform's one-process path, N = platform's N spawned processes."""
-    keep = C.FRAMES_PER_PROCESS
-    C.FRAMES_PER_PROCESS = 1 if processes > 1 else 10**12  # the measured setting, whatever n is
-    try:
-        t0 = time.perf_counter()
-        if processes == 0:
-            before(ids, files, out, threads)
-        else:
-            C._build(out, ids, files.__getitem__, 10**12, processes, lambda _: None)
-        return time.perf_counter() - t0
-    finally:
-        C.FRAMES_PER_PROCESS = keep
+    t0 = time.perf_counter()
+    if processes == 0:
+        before(ids, files, out, threads)
+    else:  # the measured count, whatever conversion_processes would pick for this n
+        C._build(out, ids, files.__getitem__, 10**12, processes, lambda _: None)
+    return time.perf_counter() - t0
 
 
 def main(argv: list[str] | None = None) -> None:

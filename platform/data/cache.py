@@ -240,8 +240,9 @@ def open_or_build_cache(
     from the per-frame npz files (build_cache_once)."""
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     ids = np.asarray(frame_ids, dtype=np.int64)
+    procs = conversion_processes(len(ids), workers)
     return FrameCache(build_cache_once(
-        cache_dir, fingerprint, lambda tmp: _build(tmp, ids, path_of, progress_every, workers, log)))
+        cache_dir, fingerprint, lambda tmp: _build(tmp, ids, path_of, progress_every, procs, log)))
 
 
 def _remove_stale_temp_dirs(cache_dir: Path) -> None:
@@ -274,10 +275,11 @@ def _build(
     frame_ids: np.ndarray,
     path_of: Callable[[int], Path],
     progress_every: int,
-    workers: int,
+    procs: int,
     log: Callable[[str], None],
 ) -> dict[str, list[int]]:
-    """Convert the frames into one memory map per key; returns the arrays' shapes.
+    """Convert the frames into one memory map per key with `procs` processes (1: in this one);
+    returns the arrays' shapes.
 
     Reading an npz is mostly Python work that holds the GIL, so reader threads made it slower,
     for stored and for deflated npz alike (`python -m benchmarks.frame_cache`; README, "The
@@ -289,7 +291,6 @@ def _build(
     first = load_frame(path_of(int(frame_ids[0])), CACHE_KEYS)
     shapes = {k: list(v.shape) for k, v in first.items()}
     per_frame = sum(v.nbytes for v in first.values())
-    procs = conversion_processes(n, workers)
     log(f"[calvin cache] converting {n} frames ({per_frame * n / 2**30:.2f} GiB) into {tmp.parent}"
         + (f" with {procs} processes" if procs > 1 else ""))
     for k, v in first.items():

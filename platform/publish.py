@@ -51,11 +51,47 @@ def cpu_model() -> str:
     return std_platform.processor() or "unknown"
 
 
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (`/proc/cpuinfo` on Linux; empty where it cannot be read)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def torch_dispatch() -> str | None:
+    """The vector ISA torch's CPU kernels dispatch to (`AVX512`, `AVX2`, `DEFAULT`; lowered by
+    ATEN_CPU_CAPABILITY), or None without torch."""
+    try:
+        import torch
+
+        return str(torch.backends.cpu.get_cpu_capability())
+    except (ImportError, AttributeError):
+        return None
+
+
+def cpu_isa() -> str:
+    """`AVX-512`, `AVX2` or `no AVX2` from the CPU's flags, with torch's dispatch when it runs
+    lower than the hardware (`AVX-512, torch dispatch AVX2`): float rounding, hence one trained
+    policy's results, follows the kernels that ran."""
+    flags = cpu_flags()
+    hardware = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2" if flags else "unknown ISA"
+    dispatch = torch_dispatch()
+    same = {"AVX-512": "AVX512", "AVX2": "AVX2"}.get(hardware)
+    if dispatch and same and dispatch != same:
+        return f"{hardware}, torch dispatch {dispatch}"
+    return hardware
+
+
 def machine() -> str:
-    """`2 cores (AMD EPYC), Linux x86_64, Python 3.11.7`: what the timing was measured on. The CPU
-    is named because one-seed results move with float rounding, which differs between CPUs."""
-    return (f"{os.cpu_count()} cores ({cpu_model()}), {std_platform.system()} {std_platform.machine()}, "
-            f"Python {std_platform.python_version()}")
+    """`2 cores (AMD EPYC, AVX-512), Linux x86_64, Python 3.11.7`: what the timing was measured on.
+    The CPU and its vector ISA are named because one seed's results move with float rounding,
+    which differs between CPUs and kernels."""
+    return (f"{os.cpu_count()} cores ({cpu_model()}, {cpu_isa()}), {std_platform.system()} "
+            f"{std_platform.machine()}, Python {std_platform.python_version()}")
 
 
 def publish(dest: str | Path, title: str, body: str, command: str, wall_s: float | None) -> Path:

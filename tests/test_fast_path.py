@@ -295,8 +295,19 @@ def _loss_and_grads(pol, batch):
     return loss.detach(), [p.grad.clone() for p in pol.parameters() if p.grad is not None]
 
 
+def _recording(image_fn, seen: list):
+    """`image_fn` (a CameraProprioPolicy._image) that also keeps every image batch it returns."""
+
+    def record(self, images, size, pad):
+        out = image_fn(self, images, size, pad)
+        seen.append(out.detach().clone())
+        return out
+
+    return record
+
+
 @pytest.mark.parametrize("policy", ["mdt", "mdtv", "mt_act", "distill_d"])
-def test_policies_train_on_the_raw_pixel_shift_exactly_as_before(monkeypatch, policy: str) -> None:
+def test_policies_train_on_the_raw_pixel_shift_as_before(monkeypatch, policy: str) -> None:
     from benchmarks.raw_shift import normalise_then_shift
     from models.distill_d.policy import DistillDPolicy
     from models.mt_act.policy import MTACTPolicy
@@ -312,9 +323,21 @@ def test_policies_train_on_the_raw_pixel_shift_exactly_as_before(monkeypatch, po
     torch.manual_seed(0)
     pol = make(cfg).train()
     batch = batch_of(cfg, 3)
+    images, old_images = [], []
+    monkeypatch.setattr(CameraProprioPolicy, "_image", _recording(CameraProprioPolicy._image, images))
     loss, grads = _loss_and_grads(pol, batch)
-    monkeypatch.setattr(CameraProprioPolicy, "_image", normalise_then_shift)
+    monkeypatch.setattr(CameraProprioPolicy, "_image", _recording(normalise_then_shift, old_images))
     old_loss, old_grads = _loss_and_grads(pol, batch)
-    assert torch.equal(loss, old_loss)
+    # what the networks receive is the same, value for value (the same integer offsets, the same
+    # normalisation of the same pixels): this is where an off-by-one shift would show
+    assert len(images) == len(old_images) > 0
+    assert all(torch.equal(a, b) for a, b in zip(images, old_images, strict=True))
+    # ...but the new path's batches are channels-last where the old ones were NCHW, so a network
+    # that does not convert them (MDT-V's patch embedding) runs other convolution kernels, which
+    # sum in another order: equal up to fp32 rounding, whose size depends on the CPU's ISA (on
+    # AVX2 the gradients differed where AVX-512 gave equal bits). rtol 1e-4 is ~100x the
+    # reorder error of these sums and far below what a different image would change (O(1)).
     assert len(grads) == len(old_grads) > 0
-    assert all(torch.equal(a, b) for a, b in zip(grads, old_grads, strict=True))
+    torch.testing.assert_close(loss, old_loss, rtol=1e-5, atol=1e-6)
+    for a, b in zip(grads, old_grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * float(b.abs().max()) + 1e-8)

@@ -136,7 +136,7 @@ CALVIN_CASES = [
      [f"episode_{FRAME:07d}.npz", "'robot_obs'", "non-finite"]),
     ("NaN statistics", _stats_nan, open_split, ["statistics.yaml", "'robot_obs.std'"]),
     ("no language annotations", _lang_no_annotations,
-     lambda r: check_language(open_split(r), batch_lang=2),
+     lambda r: check_language(open_split(r, lang_required=False), batch_lang=2),
      ["auto_lang_ann.npy", "'language.ann'", "train.batch_lang=2"]),
 ]
 
@@ -156,7 +156,7 @@ def test_language_dropped_on_purpose_is_a_warning_naming_the_file(split, tmp_pat
     root = copy(split, tmp_path)
     _lang_no_annotations(root)
     with pytest.warns(UserWarning, match=r"auto_lang_ann\.npy.*train\.batch_lang=0"):
-        check_language(open_split(root), batch_lang=0)
+        check_language(open_split(root, lang_required=False), batch_lang=0)
 
 
 def test_a_libero_task_whose_labelled_demo_is_too_short_names_file_and_demo(tmp_path):
@@ -368,3 +368,116 @@ def test_atomic_writes_leave_no_temp_file_and_the_mode_open_would_give(tmp_path)
     os.umask(umask)
     assert target.read_text() == "two" and [p.name for p in target.parent.iterdir()] == ["results.md"]
     assert target.stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600
+
+
+# ---- issue 24 (items 3 and 4): constant columns, empty annotation files, short labelled demos
+def _write_collection(split_dir: Path, constant: float) -> None:
+    """Two 15-frame episodes by the project's writer; robot_obs column 6 never moves."""
+    from platform.data.calvin_writer import CalvinSplitWriter, write_split_metadata
+
+    rng = np.random.default_rng(0)
+    w = CalvinSplitWriter(split_dir)
+    for _ in range(2):
+        for _ in range(15):
+            robot = rng.normal(size=15).astype(np.float32)
+            robot[6] = constant
+            w.add_frame({"rgb_static": rng.integers(0, 255, (8, 8, 3), dtype=np.uint8),
+                         "rgb_gripper": rng.integers(0, 255, (4, 4, 3), dtype=np.uint8),
+                         "actions": rng.normal(size=7), "rel_actions": rng.normal(size=7),
+                         "robot_obs": robot, "scene_obs": rng.normal(size=24)})
+        w.end_episode()
+    write_split_metadata(split_dir, w.segments, [(0, 12, "open_drawer", "open the drawer")])
+
+
+@pytest.mark.parametrize("use_cache", [True, False], ids=["cache", "npz"])
+def test_a_constant_robot_obs_column_the_writer_writes_is_read_back_and_normalises_finite(
+        tmp_path, use_cache):
+    import yaml
+
+    _write_collection(tmp_path / "training", constant=0.3)
+    written = yaml.safe_load((tmp_path / "training" / "statistics.yaml").read_text())["robot_obs"][0]
+    assert written["std"][6] == 1.0  # centred only: an off-by-0.01 value stays off by 0.01
+    assert all(0.3 < s < 3.0 for i, s in enumerate(written["std"]) if i != 6)  # the others: their own
+    ds = open_split(tmp_path, use_cache=use_cache)
+    stats = ds.statistics()["robot_obs"]
+    obs = ds.sample_batch(ds.vis_start(np.arange(ds.len_vis)), np.random.default_rng(0))["robot_obs"]
+    normed = (obs - np.asarray(stats["mean"])) / np.asarray(stats["std"])
+    assert np.isfinite(normed).all() and np.abs(normed[:, 6]).max() < 1e-6
+    assert abs((0.31 - stats["mean"][6]) / stats["std"][6]) < 0.02
+
+
+def test_a_zero_std_in_a_statistics_file_is_read_as_an_unscaled_column(split, tmp_path):
+    import yaml
+
+    from platform.data.calvin import parse_statistics
+
+    root = copy(split, tmp_path)
+    path = root / "training" / "statistics.yaml"
+    before = parse_statistics(path)
+    data = yaml.safe_load(path.read_text())
+    data["robot_obs"][0]["std"][3] = 0.0  # what this project's writer wrote before issue 24
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    after = open_split(root).statistics()["robot_obs"]
+    assert after["std"][3] == 1.0
+    assert after["std"][:3] + after["std"][4:] == before["robot_obs"]["std"][:3] + before["robot_obs"]["std"][4:]
+
+
+@pytest.mark.parametrize("key,value", [("robot_obs", -0.5), ("robot_obs", float("nan")),
+                                       ("scene_obs", -0.5), ("scene_obs", float("inf"))])
+def test_a_negative_or_non_finite_std_is_refused_naming_the_file_and_key(split, tmp_path, key, value):
+    import yaml
+
+    root = copy(split, tmp_path)
+    path = root / "training" / "statistics.yaml"
+    data = yaml.safe_load(path.read_text())
+    data[key][0]["std"][2] = value
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    with pytest.raises(DatasetError) as err:
+        open_split(root)
+    assert str(path) in str(err.value) and f"'{key}.std'" in str(err.value) and ">= 0" in str(err.value)
+
+
+@pytest.mark.parametrize("use_cache", [True, False], ids=["cache", "npz"])
+def test_an_annotation_file_without_annotations_is_refused_while_language_is_required(
+        split, tmp_path, use_cache):
+    root = copy(split, tmp_path)
+    _lang_no_annotations(root)
+    with pytest.raises(DatasetError) as err:
+        open_split(root, use_cache=use_cache)
+    msg = str(err.value)
+    assert str(root / "training" / "lang_annotations" / "auto_lang_ann.npy") in msg
+    assert "holds no annotations" in msg and "data.calvin.lang_required=false" in msg
+
+
+@pytest.mark.parametrize("use_cache", [True, False], ids=["cache", "npz"])
+def test_an_annotation_file_without_annotations_warns_naming_it_when_language_is_optional(
+        split, tmp_path, use_cache):
+    root = copy(split, tmp_path)
+    _lang_no_annotations(root)
+    with pytest.warns(UserWarning, match=r"lang_annotations/auto_lang_ann\.npy: holds no annotations"):
+        ds = open_split(root, use_cache=use_cache, lang_required=False)
+    assert ds.len_lang == 0 and ds.len_vis > 0
+
+
+def test_a_libero_task_whose_labelled_demos_are_shorter_than_the_window_warns_once_per_task(tmp_path):
+    import warnings
+
+    from platform.config.libero import LiberoDataConfig
+    from platform.data.libero import LiberoDataset
+    from tests.test_libero_data import write_official_file
+
+    write_official_file(tmp_path / "soup_demo.hdf5", "alphabet_soup", 1, lengths=[6])
+    write_official_file(tmp_path / "butter_demo.hdf5", "butter", 3, lengths=[5, 7, 8])
+    write_official_file(tmp_path / "cheese_demo.hdf5", "cream_cheese", 2, lengths=[20, 20])
+    cfg = LiberoDataConfig(path=str(tmp_path), action_chunk=10, lang_fraction=0.5)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ds = LiberoDataset(cfg)
+    said = [str(w.message) for w in caught if "has no language window" in str(w.message)]
+    assert len(said) == 2, said  # soup and butter, each once; cheese has its window
+    soup = next(m for m in said if "task 'soup'" in m)
+    assert str(tmp_path / "soup_demo.hdf5") in soup and "data/demo_0 (6 frames)" in soup
+    assert "action_chunk=10" in soup
+    butter = next(m for m in said if "task 'butter'" in m)
+    assert butter.count("data/demo_") == 2 and "frames)" in butter  # both labelled demos, one warning
+    assert ds.len_lang == 1 and ds.lang_text[0].startswith("pick up the cream cheese")

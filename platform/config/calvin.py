@@ -39,7 +39,7 @@ class CalvinDataConfig:
     goal_max: int = 50
     goal_offset_mode: str = "paper"  # "paper": j from t; "authors": T + 1 + geometric, 31-60
     lang_folder: str = "lang_annotations"  # or e.g. "lang_clip_resnet50"; "" = no language
-    lang_required: bool = True  # False: a missing auto_lang_ann.npy means zero annotations
+    lang_required: bool = True  # False: a missing or empty auto_lang_ann.npy means zero annotations
     use_cache: bool = True  # read from the memory-mapped cache (False: one npz per frame)
     cache_dir: str = ""  # "" = <path>/.cache_<split>
     cache_progress_every: int = 10_000  # print conversion progress every N frames

@@ -324,6 +324,8 @@ class CalvinDataset(WindowIndex):
                     f"{self._lang_path}: language.ann ({len(texts)}), language.task ({len(tasks)}) and info.indx ({len(indx)}) differ in length"
                 )
             n_ann = len(texts)
+            if n_ann == 0:
+                self._no_annotations()
             for row, ((s, e), text, task) in enumerate(zip(indx, texts, tasks, strict=True)):
                 s, e = int(s), int(e)
                 try:
@@ -348,12 +350,23 @@ class CalvinDataset(WindowIndex):
             )
         if self._lang_path.is_file() and not self.lang_text:
             self.lang_problem = (
-                f"{self._lang_path}: key 'language.ann' has no annotations" if n_ann == 0 else
+                f"{self._lang_path}: holds no annotations (key 'language.ann' is empty)" if n_ann == 0 else
                 f"{self._lang_path}: all {n_ann} annotations of key 'info.indx' lie outside the "
                 f"segments of ep_start_end_ids.npy or are shorter than action_chunk={T}")
         self.lang_start = np.asarray(starts, dtype=np.int64)
         self.lang_last_start = np.asarray(last_starts, dtype=np.int64)
         self._lang_rows = np.asarray(rows, dtype=np.int64)
+
+    def _no_annotations(self) -> None:
+        """An auto_lang_ann.npy without annotations is a missing one: refused while
+        data.calvin.lang_required, else read as zero annotations with a warning."""
+        what = f"{self._lang_path}: holds no annotations (key 'language.ann' is empty)"
+        if self.cfg.lang_required:
+            raise CalvinFormatError(
+                f"{what}, but data.calvin.lang_required=true; fix the annotations, or set "
+                "data.calvin.lang_required=false to read this split without language")
+        warnings.warn(f"{what}: reading the split without language "
+                      "(data.calvin.lang_required=false)", stacklevel=4)
 
     def __repr__(self) -> str:
         return (

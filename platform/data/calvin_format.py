@@ -14,9 +14,22 @@ import yaml
 from .cache import CalvinFormatError
 from .errors import load_npy, load_pickled_npy
 
+# A column whose std is at most this fraction of max(|mean|, 1) is constant: float64 sums of a
+# constant float32 column leave a std of ~1e-8 * |mean| (cancellation), not 0, and dividing by
+# that would blow an off-by-a-little value at evaluation up by 1e8.
+CONSTANT_STD_RELATIVE = 1e-6
+
+
+def usable_std(mean: list[float], std: list[float]) -> list[float]:
+    """The std each robot_obs/scene_obs column is divided by: its own, or 1.0 for a constant
+    column (centred, not scaled); the one rule the writer writes and the reader applies."""
+    return [1.0 if s <= CONSTANT_STD_RELATIVE * max(abs(m), 1.0) else float(s)
+            for m, s in zip(mean, std, strict=True)]
+
 
 def parse_statistics(path: Path) -> dict:
-    """statistics.yaml -> plain lists; accepts act_*_bound and action_*_bound spellings."""
+    """statistics.yaml -> plain lists, stds >= 0 with a constant column's std read as 1.0
+    (usable_std); accepts act_*_bound and action_*_bound spellings."""
     if not path.is_file():
         raise FileNotFoundError(f"CALVIN statistics file not found: {path}")
     try:
@@ -42,6 +55,9 @@ def parse_statistics(path: Path) -> dict:
             "mean": [float(x) for x in norm["mean"]],
             "std": [float(x) for x in norm["std"]],
         }
+        if len(out[key]["mean"]) != len(out[key]["std"]):
+            raise CalvinFormatError(f"{path}: key {key!r} has {len(out[key]['mean'])} means and "
+                                    f"{len(out[key]['std'])} stds")
     for lo, hi in (("act_min_bound", "act_max_bound"), ("action_min_bound", "action_max_bound")):
         if lo in data and hi in data:
             out["act_min_bound"] = [float(x) for x in data[lo]]
@@ -51,11 +67,16 @@ def parse_statistics(path: Path) -> dict:
         raise CalvinFormatError(
             f"{path}: missing keys 'act_min_bound'/'act_max_bound' (or 'action_min_bound'/'action_max_bound')"
         )
-    for key, values in (("robot_obs.mean", out["robot_obs"]["mean"]), ("robot_obs.std", out["robot_obs"]["std"]),
-                        ("act_min_bound", out["act_min_bound"]), ("act_max_bound", out["act_max_bound"])):
-        if not all(np.isfinite(values)) or (key.endswith("std") and min(values, default=1.0) <= 0):
+    vectors = [(f"{k}.{part}", out[k][part]) for k in ("robot_obs", "scene_obs") if k in out
+               for part in ("mean", "std")]
+    for key, values in (*vectors, ("act_min_bound", out["act_min_bound"]),
+                        ("act_max_bound", out["act_max_bound"])):
+        if not all(np.isfinite(values)) or (key.endswith("std") and min(values, default=0.0) < 0):
             raise CalvinFormatError(f"{path}: key {key!r} must hold finite numbers"
-                                    f"{' > 0' if key.endswith('std') else ''}, got {values}")
+                                    f"{' >= 0' if key.endswith('std') else ''}, got {values}")
+    for key in ("robot_obs", "scene_obs"):
+        if key in out:  # a constant column (std 0) is centred only: see usable_std
+            out[key]["std"] = usable_std(out[key]["mean"], out[key]["std"])
     return out
 
 

@@ -11,6 +11,8 @@ import yaml
 
 from platform.files import atomic_write_bytes
 
+from .calvin_format import usable_std
+
 FRAME_KEYS = {"rgb_static": np.uint8, "rgb_gripper": np.uint8, "actions": np.float32,
               "rel_actions": np.float32, "robot_obs": np.float32, "scene_obs": np.float32}
 VECTOR_SHAPES = {"actions": (7,), "rel_actions": (7,), "robot_obs": (15,), "scene_obs": (24,)}
@@ -111,12 +113,13 @@ class CalvinSplitWriter:
 
 
 def _normalize_entry(s: dict) -> list[dict]:
-    """CALVIN's statistics.yaml entry: a NormalizeVector with mean and std."""
+    """CALVIN's statistics.yaml entry: a NormalizeVector with mean and std; a constant
+    column gets std 1.0 (usable_std), so the reader and CALVIN's own loader never divide by 0."""
     n = max(int(s["n"]), 1)
-    mean = s["sum"] / n
-    std = np.sqrt(np.maximum(s["sumsq"] / n - mean * mean, 0.0))
+    mean = [float(x) for x in s["sum"] / n]
+    std = np.sqrt(np.maximum(s["sumsq"] / n - np.square(mean), 0.0))
     return [{"_target_": "calvin_agent.utils.transforms.NormalizeVector",
-             "mean": [float(x) for x in mean], "std": [float(x) for x in std]}]
+             "mean": mean, "std": usable_std(mean, [float(x) for x in std])}]
 
 
 def write_split_metadata(split_dir: Path, segments: Sequence[tuple[int, int]],

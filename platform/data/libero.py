@@ -33,6 +33,7 @@ import hashlib
 import json
 import math
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -225,6 +226,14 @@ class LiberoDataset(EpisodicFrames):
         windowed_task = np.zeros(len(self.files), dtype=bool)
         windowed_task[self.demo_task[lab]] = True
         silent = np.flatnonzero(labelled_task & ~windowed_task)  # labels that give no window
+        for t in silent:  # one warning per task, whatever train.batch_lang is
+            rows = np.flatnonzero(self.demo_labelled & (self.demo_task == t))
+            demos = ", ".join(f"data/{self.demo_name[i].split(':')[-1]} ({self.demo_len[i]} frames)"
+                              for i in rows)
+            warnings.warn(f"{self.files[t]}: task {task_name(self.files[t])!r} has no language window: "
+                          f"its labelled demo(s) {demos} are shorter than the window "
+                          f"(action_chunk={T} frames; data.libero.lang_fraction={cfg.lang_fraction})",
+                          stacklevel=2)
         if len(silent):
             t = int(silent[0])
             short = [self.demo_name[i].split(":")[-1]

@@ -1,6 +1,9 @@
 # MDT on a local LeRobot-format dataset (v3.0, or v2.1) at smoke scale, for 2 CPU cores: the
 # smoke MDT, a few hundred steps, then the open-loop evaluation on held-out episodes (action
 # error against the recorded chunks; there is no simulator). Format and mapping: docs/lerobot.md.
+# The dataset's actions and state stay in their physical units (PushT pixels, joint angles,
+# metres): the policy normalises them with statistics it keeps in its checkpoint and predicts
+# in those units, so eval/action_mse and eval/action_mae are in the dataset's units too.
 #
 #   python -m platform.train configs/lerobot_example.yaml --set data.lerobot.path=DIR
 #
@@ -24,7 +27,7 @@ data:
     static_key: observation.images.top    # camera feature -> MDT's static image
     gripper_key: observation.images.wrist # camera feature -> MDT's wrist image (may equal static_key)
     state_key: observation.state          # vector feature -> robot_obs ("" = zeros)
-    action_key: action                    # vector feature -> actions (used as stored: MDT expects ~[-1, 1])
+    action_key: action                    # vector feature -> actions (in the dataset's units)
     state_indices: []                     # entries of the state to use, in order ([] = all)
     action_indices: []                    # entries of the action to use ([] = all; at most model.action_dim)
     lang_fraction: 1.0                    # share of task runs keeping the task string (0.01 ~ CALVIN's 1 %)
@@ -32,6 +35,9 @@ data:
     goal_mode: final                      # final: the episode's last frame; geometric: CALVIN's sampler
     holdout_episodes: []                  # e.g. [0, 7]: kept out of training, scored by the evaluation
     eval_windows: 64
+    action_norm: MIN_MAX                  # lerobot's names: MIN_MAX (to [-1, 1]), MEAN_STD, IDENTITY
+    state_norm: MEAN_STD
+    stats_source: auto                    # auto: meta/stats.json when present, else the training episodes
 train:
   max_steps: 300
   batch_vis: 16

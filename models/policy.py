@@ -61,7 +61,7 @@ class TrainBatch:
     """Windows of play data, all with an image goal; `lang` is set for labelled windows."""
 
     obs: Observation
-    actions: torch.Tensor  # (B, T, A) float32 in [-1, 1]
+    actions: torch.Tensor  # (B, T, A) float32 in the dataset's units (the policy normalises)
     goal_rgb_static: torch.Tensor  # (B, H, W, 3) uint8
     future_rgb_static: torch.Tensor  # (B, H, W, 3) uint8, frame t+v for MGF
     future_rgb_gripper: torch.Tensor  # (B, h, w, 3) uint8
@@ -166,13 +166,45 @@ class Policy(nn.Module, ABC):
 
     @abstractmethod
     def set_normalization(self, stats: dict) -> None:
-        """Store dataset statistics (`robot_obs` mean/std, action bounds) as buffers."""
+        """Store dataset statistics (`robot_obs`, and `action` with its mode) as buffers."""
+
+
+# LeRobot's names for how a vector feature is normalised (docs/lerobot.md, "Normalisation")
+NORM_MODES = ("IDENTITY", "MEAN_STD", "MIN_MAX")
+
+
+def norm_params(mode: str, entry: dict, dim: int, what: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(loc, scale), each (dim,) float32, such that x_norm = (x - loc) / scale under `mode`:
+    MEAN_STD (mean, std), MIN_MAX (to [-1, 1]: mid-range, half-range), IDENTITY (0, 1)."""
+    if mode not in NORM_MODES:
+        raise ValueError(f"{what} normalisation mode {mode!r}: must be one of {list(NORM_MODES)}")
+    if mode == "IDENTITY":
+        return torch.zeros(dim), torch.ones(dim)
+    names = ("mean", "std") if mode == "MEAN_STD" else ("min", "max")
+    missing = [n for n in names if n not in entry]
+    if missing:
+        raise ValueError(f"{what} statistics lack {missing} needed by {mode} (have {sorted(entry)})")
+    a, b = (torch.as_tensor(entry[n], dtype=torch.float64).flatten() for n in names)
+    if a.numel() != dim or b.numel() != dim:
+        raise ValueError(f"{what} statistics have {a.numel()}/{b.numel()} entries, the policy takes {dim}")
+    loc, spread = (a, b) if mode == "MEAN_STD" else ((a + b) / 2, (b - a) / 2)
+    # a constant dimension (std == 0, min == max) would divide by zero: it is only centred,
+    # so its normalised value is 0 and un-normalising gives the constant back
+    scale = torch.where(spread > 1e-8, spread, torch.ones_like(spread))
+    return loc.float(), scale.float()
 
 
 def copy_robot_obs_stats(stats: dict, mean: torch.Tensor, std: torch.Tensor) -> None:
-    """Copy stats["robot_obs"] mean/std into the (proprio_dim,) buffers; no-op if absent."""
+    """Copy stats["robot_obs"] into the (proprio_dim,) buffers; no-op if absent. Without a
+    "mode" its mean/std are copied as given (MEAN_STD, as CALVIN's statistics have always been
+    read); with one, `norm_params` turns them into (loc, scale)."""
     ro = stats.get("robot_obs")
     if ro is None:
+        return
+    if "mode" in ro:
+        loc, scale = norm_params(ro["mode"], ro, mean.numel(), "robot_obs")
+        mean.copy_(loc)
+        std.copy_(scale)
         return
     m = torch.as_tensor(ro["mean"], dtype=torch.float32).flatten()
     s = torch.as_tensor(ro["std"], dtype=torch.float32).flatten()
@@ -198,6 +230,18 @@ class CameraProprioPolicy(Policy):
         # them here, before a subclass builds its networks, keeps the checkpoint key order
         self.register_buffer("robot_obs_mean", torch.zeros(cfg.proprio_dim))
         self.register_buffer("robot_obs_std", torch.ones(cfg.proprio_dim))
+        # actions: the network sees (a - action_loc) / action_scale; IDENTITY (0, 1) until
+        # set_normalization is given an "action" entry. action_clip: whether sampled chunks
+        # are clamped to [-1, 1] in that space (not for MEAN_STD, whose range is unbounded);
+        # clip_actions mirrors it on the host so that sampling never reads a device value
+        self.register_buffer("action_loc", torch.zeros(cfg.action_dim))
+        self.register_buffer("action_scale", torch.ones(cfg.action_dim))
+        self.register_buffer("action_clip", torch.ones((), dtype=torch.bool))
+        self.clip_actions = True
+
+    # buffers newer than some checkpoints, whose initial values act as those checkpoints did
+    # (IDENTITY actions, clamped to [-1, 1]): a checkpoint without them loads with these
+    DEFAULTED_BUFFERS = ("action_loc", "action_scale", "action_clip")
 
     def _image(self, images: torch.Tensor, size: int, pad: int) -> torch.Tensor:
         """uint8 (B, H, W, 3) -> normalised (B, 3, size, size), random-shifted in training only."""
@@ -225,14 +269,39 @@ class CameraProprioPolicy(Policy):
             noise = torch.randn(batch_size, self.cfg.action_chunk, self.cfg.action_dim, device=device)
         return noise.to(device, torch.float32)
 
+    def _norm_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """Actions (B, T, A) in the dataset's units -> the normalised space the network learns.
+
+        Exact for IDENTITY: (a - 0) / 1 is a, so already-normalised data (CALVIN) is untouched."""
+        return (actions - self.action_loc) / self.action_scale
+
+    def _unnorm_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """Sampled actions (B, T, A), normalised -> the dataset's units (exact for IDENTITY)."""
+        return actions * self.action_scale + self.action_loc
+
     def set_normalization(self, stats: dict) -> None:
-        """Store robot_obs mean/std as buffers; stats = {"robot_obs": {"mean": [...], "std": [...]}}."""
+        """Store the statistics as buffers: stats["robot_obs"] {"mean", "std"} (or with a "mode"
+        and that mode's entries), stats["action"] {"mode", and "mean"/"std" or "min"/"max"}.
+        Without an "action" entry the actions are IDENTITY (taken as already in [-1, 1])."""
         copy_robot_obs_stats(stats, self.robot_obs_mean, self.robot_obs_std)
+        act = stats.get("action") or {"mode": "IDENTITY"}
+        loc, scale = norm_params(act.get("mode", ""), act, self.action_loc.numel(), "action")
+        self.action_loc.copy_(loc)
+        self.action_scale.copy_(scale)
+        self.clip_actions = act["mode"] != "MEAN_STD"
+        self.action_clip.fill_(self.clip_actions)
+
+    def _load_from_state_dict(self, state_dict: dict, prefix: str, *args: Any, **kwargs: Any) -> None:
+        """Restore the host mirror of `action_clip` with the buffers (checkpoint loading)."""
+        clip = state_dict.get(prefix + "action_clip")
+        if clip is not None:
+            self.clip_actions = bool(clip)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
 __all__ = [
     "Observation", "Goal", "TrainBatch", "PlayBatch", "FrozenEmbedder", "weights_digest", "Policy",
     "cat_observations", "part_means",
-    "copy_robot_obs_stats", "CameraProprioPolicy",
+    "copy_robot_obs_stats", "CameraProprioPolicy", "NORM_MODES", "norm_params",
 ]
 

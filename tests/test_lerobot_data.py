@@ -21,7 +21,7 @@ from platform.config.lerobot import LeRobotDataConfig  # noqa: E402
 from platform.data import keys as K  # noqa: E402
 from platform.data.batching import PlayBatchSampler  # noqa: E402
 from platform.data.lerobot import LeRobotDataset, LeRobotFormatError  # noqa: E402
-from platform.data.lerobot_writer import Episode, write_lerobot_dataset  # noqa: E402
+from platform.data.lerobot_writer import LOSSLESS, Episode, write_lerobot_dataset  # noqa: E402
 
 STATIC, WRIST = "observation.images.top", "observation.images.wrist"
 LENGTHS = (40, 36, 44)
@@ -52,7 +52,8 @@ def episodes() -> list[Episode]:
 @pytest.fixture(scope="module")
 def v3_dir(tmp_path_factory) -> Path:
     """Three episodes, two tasks, two cameras; two episodes per data and video file."""
-    return write_lerobot_dataset(tmp_path_factory.mktemp("lerobot") / "ds", episodes(), episodes_per_file=2)
+    return write_lerobot_dataset(tmp_path_factory.mktemp("lerobot") / "ds", episodes(), episodes_per_file=2,
+                                 **LOSSLESS)
 
 
 def config(root: Path, **kw) -> LeRobotDataConfig:
@@ -149,9 +150,10 @@ def test_runs_of_several_tasks_in_one_episode_are_separate_annotations(tmp_path:
 
 def test_v21_layout_and_png_image_features_read_the_same_frames(v3_dir: Path, tmp_path: Path) -> None:
     ref = LeRobotDataset(config(v3_dir))
-    v21 = LeRobotDataset(config(write_lerobot_dataset(tmp_path / "v21", episodes(), version="v2.1")))
+    v21 = LeRobotDataset(config(write_lerobot_dataset(tmp_path / "v21", episodes(), version="v2.1", **LOSSLESS)))
     assert v21.meta.version == "v2.1" and (tmp_path / "v21/meta/episodes.jsonl").is_file()
-    png = LeRobotDataset(config(write_lerobot_dataset(tmp_path / "png", episodes(), image_keys=(WRIST,))))
+    png = LeRobotDataset(config(write_lerobot_dataset(tmp_path / "png", episodes(), image_keys=(WRIST,),
+                                                      **LOSSLESS)))
     for ds in (v21, png):
         for name in ("rgb_static", "rgb_gripper"):
             assert np.array_equal(ds._arrays[name], ref._arrays[name]), name
@@ -239,6 +241,7 @@ def test_the_example_config_finalizes_from_the_model(v3_dir: Path) -> None:
     lr = cfg.data.lerobot
     assert (lr.action_chunk, lr.state_dim, lr.action_dim) == (cfg.model.action_chunk, 15, 7)
     assert (lr.image_size_static, lr.image_size_gripper) == (96, 64) and lr.action_indices == (0, 1)
+    assert (lr.action_norm, lr.state_norm, lr.stats_source) == ("MIN_MAX", "MEAN_STD", "auto")  # physical units
     assert from_yaml(dump_yaml(cfg)) == cfg
     assert benchmarks.metrics(cfg).primary == "eval/action_mse" and benchmarks.metrics(cfg).mode == "min"
     assert "lerobot" in benchmarks.names()

@@ -19,7 +19,7 @@ import torch
 from models.diffusion.config import DiffusionConfig
 from models.diffusion.edm import NetFn, edm_c_noise, edm_denoise, edm_loss, edm_scalings
 from models.diffusion.noise import sample_log_logistic
-from models.diffusion.sampling import make_sigmas, sample, sample_indexed
+from models.diffusion.sampling import make_sigmas, sample_indexed
 from models.sharding import per_sample
 
 # prepare(c_noise (n,)) -> net_i(c_in x (B, T, A), i) -> F (B, T, A): a network that did the
@@ -54,19 +54,31 @@ def sampling_sigmas(cfg: DiffusionConfig, device: torch.device | str | None = No
                        rho=cfg.karras_rho, device=device)
 
 
+def _clipped(actions: torch.Tensor, clip: bool) -> torch.Tensor:
+    """Sampled (normalised) chunks clamped to [-1, 1], or as sampled (MEAN_STD-normalised
+    actions have no bound); the policy maps them back to the dataset's units."""
+    return actions.clamp(-1.0, 1.0) if clip else actions
+
+
 def sample_actions(cfg: DiffusionConfig, net: NetFn, noise: torch.Tensor,
-                   sigmas: torch.Tensor | None = None) -> torch.Tensor:
-    """Action chunks (B, T, A) in [-1, 1], sampled from noise (B, T, A) ~ N(0, I) as cfg sets it."""
-    sigmas = sampling_sigmas(cfg, noise.device) if sigmas is None else sigmas
+                   sigmas: torch.Tensor | None = None, clip: bool = True) -> torch.Tensor:
+    """Normalised action chunks (B, T, A), in [-1, 1] with `clip`, sampled from noise (B, T, A)
+    ~ N(0, I) as cfg sets it."""
+    host = None
+    if sigmas is None:  # the schedule's floats known on the host: Heun and DPM++ branch on them
+        cpu = sampling_sigmas(cfg, "cpu")
+        sigmas, host = cpu.to(noise.device), cpu.tolist()
+    b = noise.shape[0]
 
-    def denoiser(x_t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        return edm_denoise(net, x_t, s, cfg.sigma_data)
+    def denoiser(x_t: torch.Tensor, i: int) -> torch.Tensor:
+        return edm_denoise(net, x_t, sigmas[i].expand(b), cfg.sigma_data)
 
-    return sample(cfg.sampler, denoiser, noise * sigmas[0], sigmas).clamp(-1.0, 1.0)
+    return _clipped(sample_indexed(cfg.sampler, denoiser, noise * sigmas[0], sigmas, host), clip)
 
 
 def sample_actions_prepared(cfg: DiffusionConfig, prepare: PrepareFn, noise: torch.Tensor,
-                            sigmas: torch.Tensor | None = None, host: list[float] | None = None) -> torch.Tensor:
+                            sigmas: torch.Tensor | None = None, host: list[float] | None = None,
+                            clip: bool = True) -> torch.Tensor:
     """`sample_actions` for a network that precomputes its per-noise-level work once per chunk.
 
     The EDM scalings of each level are computed once too; the steps and their arithmetic are
@@ -83,7 +95,7 @@ def sample_actions_prepared(cfg: DiffusionConfig, prepare: PrepareFn, noise: tor
     def denoiser(x_t: torch.Tensor, i: int) -> torch.Tensor:
         return c_skip[i] * x_t + c_out[i] * net_i(c_in[i] * x_t, i)
 
-    return sample_indexed(cfg.sampler, denoiser, noise * sigmas[0], sigmas, host).clamp(-1.0, 1.0)
+    return _clipped(sample_indexed(cfg.sampler, denoiser, noise * sigmas[0], sigmas, host), clip)
 
 
 __all__ = [

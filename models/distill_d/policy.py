@@ -18,6 +18,7 @@ from models.distill_d.unet import ConditionalUnet1D
 from models.encoders.goal import GoalImageEncoder
 from models.encoders.resnet import ResNet18
 from models.encoders.text import HashedTextEncoder
+from models.metrics import host_floats
 from models.policy import (
     CameraProprioPolicy,
     Goal,
@@ -92,12 +93,12 @@ class DistillDPolicy(CameraProprioPolicy):
         if batch.lang is not None:
             goals.append(self._goal_lang(batch.lang.lang))
         cond = self._cond(obs_feat, torch.cat(goals))
-        actions = torch.cat([p.actions for p in parts]).to(device, torch.float32)
+        actions = self._norm_actions(torch.cat([p.actions for p in parts]).to(device, torch.float32))
         sigma = training_sigmas(d, sum(sizes), device)
         sm = score_matching_loss(d, lambda x_in, c_noise: self.unet(x_in, c_noise, cond), actions, sigma)
         sm_parts = part_means(sm, sizes)
         total = sm_parts.sum() / len(parts)
-        return total, {"loss_sm": float(sm_parts.mean().detach()), "loss": float(total.detach())}
+        return total, host_floats({"loss_sm": sm_parts.mean(), "loss": total})
 
     # ----- inference --------------------------------------------------------------------------
 
@@ -105,7 +106,8 @@ class DistillDPolicy(CameraProprioPolicy):
     def predict_actions(
         self, obs: Observation, goal: Goal, noise: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """DDIM action chunks (B, T, A) in [-1, 1]; `noise` (B, T, A) ~ N(0, I) fixes the start.
+        """DDIM action chunks (B, T, A) in the dataset's units; `noise` (B, T, A) ~ N(0, I) fixes
+        the start.
 
         The condition vector is computed once per chunk; the sampling steps run the U-Net only.
         """
@@ -114,7 +116,9 @@ class DistillDPolicy(CameraProprioPolicy):
         cond = self._cond(obs_feat, goal_emb)
         noise = self._start_noise(noise, cond.shape[0])
         # the sampler, schedule and sigma range of cfg.diffusion, as for MDT (default DDIM)
-        return sample_actions(self.cfg.diffusion, lambda x_in, c_noise: self.unet(x_in, c_noise, cond), noise)
+        out = sample_actions(self.cfg.diffusion, lambda x_in, c_noise: self.unet(x_in, c_noise, cond), noise,
+                             clip=self.clip_actions)
+        return self._unnorm_actions(out)
 
     def reset(self) -> None:
         """No per-episode state."""

@@ -25,6 +25,7 @@ from models.mdt.cla import CLAHead
 from models.mdt.config import MDTConfig
 from models.mdt.mgf import build_mgf_head, mgf_part_losses
 from models.mdt.transformer import MDTTransformer
+from models.metrics import host_floats
 from models.policy import (
     CameraProprioPolicy,
     FrozenEmbedder,
@@ -218,28 +219,28 @@ class MDTPolicy(CameraProprioPolicy):
         c_noise = edm_c_noise(sigma) if self.transformer.encoder_needs_noise else None
         ctx, ctx_cla = self._encode_windows(parts, use_cla, c_noise)  # (n_all, N, D), (n_lang, N, D) | None
 
-        logs: dict[str, float] = {}
+        logs: dict[str, torch.Tensor] = {}
         if c.action_free:  # action-free pretraining: no actions, so no L_SM (MGF + CLA only)
             total = ctx.new_zeros(())
         else:
-            actions = torch.cat([p.actions for p in parts]).to(device, torch.float32)
+            actions = self._norm_actions(torch.cat([p.actions for p in parts]).to(device, torch.float32))
             decode = self._net_method(self.transformer, "decode")
             sm = score_matching_loss(c.diffusion, lambda x_in, c_noise: decode(x_in, c_noise, ctx), actions, sigma)
             sm_parts = part_means(sm, sizes)
             total = sm_parts.sum()
-            logs["loss_sm"] = float(sm_parts.mean().detach())
+            logs["loss_sm"] = sm_parts.mean()
 
         if self.mgf is not None:
             mgf_parts = mgf_part_losses(self.mgf, ctx, parts, c.mgf.image_size)
             total = total + c.mgf.weight * mgf_parts.sum()
-            logs["loss_mgf"] = float(mgf_parts.mean().detach())
+            logs["loss_mgf"] = mgf_parts.mean()
         if use_cla:
             cla = self.cla(self._cla_features(ctx_cla), self._cla_features(ctx[n_vis:]))
             total = total + c.cla.weight * cla
-            logs["loss_cla"] = float(cla.detach())
+            logs["loss_cla"] = cla
         total = total / len(parts)
-        logs["loss"] = float(total.detach())
-        return total, logs
+        logs["loss"] = total
+        return total, host_floats(logs)
 
     def _net_method(self, module: nn.Module, name: str) -> Callable:
         """module.<name>, torch.compile'd with fast.compile."""
@@ -257,7 +258,8 @@ class MDTPolicy(CameraProprioPolicy):
     def predict_actions(
         self, obs: Observation, goal: Goal, noise: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """Sampled action chunks (B, T, A) in [-1, 1]; `noise` (B, T, A) ~ N(0, I) fixes the start.
+        """Sampled action chunks (B, T, A) in the dataset's units (sampled in the normalised
+        space, clamped there to [-1, 1] unless MEAN_STD); `noise` (B, T, A) ~ N(0, I) fixes the start.
 
         Sampler, schedule, steps and sigma range come from cfg.diffusion (default: 10 DDIM
         steps on the exponential schedule, paper Tab. hyperparameters). The encoder sees neither
@@ -272,7 +274,8 @@ class MDTPolicy(CameraProprioPolicy):
             obs_tok = self._obs_tokens(obs)
             goal_tok = self._goal_token(goal)
             noise = self._start_noise(noise, obs_tok.shape[0])
-            return self._sample(goal_tok, obs_tok, noise).float()
+            out = self._sample(goal_tok, obs_tok, noise).float()
+        return self._unnorm_actions(out)
 
     def _sample(self, goal_tok: torch.Tensor, obs_tok: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """The sampling loop from the goal and state tokens: plain, precomputed or graph-replayed."""
@@ -289,7 +292,7 @@ class MDTPolicy(CameraProprioPolicy):
             def net(x_in: torch.Tensor, c_noise: torch.Tensor) -> torch.Tensor:
                 return tf.decode(x_in, c_noise, tf.encode(goal_tok, obs_tok, c_noise))
 
-        return sample_actions(self.cfg.diffusion, net, noise)
+        return sample_actions(self.cfg.diffusion, net, noise, clip=self.clip_actions)
 
     def _sample_prepared(self, goal_tok: torch.Tensor, obs_tok: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """The encoder once, then the decoder with its per-chunk work done once (fast.precompute),
@@ -299,9 +302,10 @@ class MDTPolicy(CameraProprioPolicy):
         fast = self.cfg.fast
         tf = packed_linears(self.transformer) if packs_linears(fast, obs_tok) else self.transformer
         context = tf.encode(goal_tok, obs_tok)
-        if fast.cuda_graphs and context.is_cuda:
+        if fast.cuda_graphs and context.is_cuda and self.clip_actions:  # the graph clamps
             return graphed_sample(self, context, noise)
-        return sample_actions_prepared(self.cfg.diffusion, prepared_net(tf, context, fast.compile), noise)
+        return sample_actions_prepared(self.cfg.diffusion, prepared_net(tf, context, fast.compile), noise,
+                                       clip=self.clip_actions)
 
     def reset(self) -> None:
         """No per-episode state: instruction embeddings are deterministic and stay cached."""

@@ -14,6 +14,7 @@ from models.encoders.goal import GoalImageEncoder
 from models.encoders.text import HashedTextEncoder
 from models.mdt.mgf import build_mgf_head, mgf_part_losses
 from models.mdt.transformer import goal_mlp
+from models.metrics import host_floats
 from models.mt_act.config import MTACTConfig
 from models.mt_act.network import (
     ACTTransformer,
@@ -112,7 +113,7 @@ class MTACTPolicy(CameraProprioPolicy):
         goals = [self._goal_image_token(batch.vis.goal_rgb_static)]
         if batch.lang is not None:
             goals.append(self._goal_lang_token(batch.lang.lang))
-        actions = torch.cat([p.actions for p in parts]).to(device, torch.float32)
+        actions = self._norm_actions(torch.cat([p.actions for p in parts]).to(device, torch.float32))
 
         mu, logvar = self.cvae(actions, proprio)
         eps = per_sample(lambda k, gen: torch.randn_like(mu) if gen is None else
@@ -126,15 +127,14 @@ class MTACTPolicy(CameraProprioPolicy):
         l1_parts = part_means(l1, sizes)
         kl_parts = part_means(kl, sizes)
         total = (l1_parts + c.cvae.kl_weight * kl_parts).sum()
-        logs: dict[str, float] = {"loss_l1": float(l1_parts.mean().detach()),
-                                  "loss_kl": float(kl_parts.mean().detach())}
+        logs: dict[str, torch.Tensor] = {"loss_l1": l1_parts.mean(), "loss_kl": kl_parts.mean()}
         if self.mgf is not None:
             mgf_parts = mgf_part_losses(self.mgf, memory, parts, c.mgf.image_size)
             total = total + c.mgf.weight * mgf_parts.sum()
-            logs["loss_mgf"] = float(mgf_parts.mean().detach())
+            logs["loss_mgf"] = mgf_parts.mean()
         total = total / len(parts)
-        logs["loss"] = float(total.detach())
-        return total, logs
+        logs["loss"] = total
+        return total, host_floats(logs)
 
     # ----- inference --------------------------------------------------------------------------
 
@@ -142,14 +142,16 @@ class MTACTPolicy(CameraProprioPolicy):
     def predict_actions(
         self, obs: Observation, goal: Goal, noise: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """Action chunks (B, T, A) in [-1, 1] with z = prior mean; `noise` is unused (deterministic)."""
+        """Action chunks (B, T, A) in the dataset's units with z = prior mean (clamped to [-1, 1]
+        in the normalised space unless MEAN_STD); `noise` is unused (deterministic)."""
         state_tok, _ = self._state_tokens(obs)
         if goal.lang is not None:
             goal_tok = self._goal_lang_token(goal.lang)
         else:
             goal_tok = self._goal_image_token(goal.rgb_static)
         z = torch.zeros(state_tok.shape[0], self.cfg.cvae.latent_dim, device=state_tok.device)
-        return self.transformer.decode(self._encode(z, goal_tok, state_tok)).clamp(-1.0, 1.0)
+        out = self.transformer.decode(self._encode(z, goal_tok, state_tok))
+        return self._unnorm_actions(out.clamp(-1.0, 1.0) if self.clip_actions else out)
 
     def reset(self) -> None:
         """No per-episode state."""

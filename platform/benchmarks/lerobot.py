@@ -47,7 +47,8 @@ def dataset(cfg: ExperimentConfig):
 
 def evaluate(act_fn: ActFn, chunk_shape: tuple[int, int], cfg: ExperimentConfig, use_ray: bool) -> dict:
     """Open-loop action error on `eval_windows` windows of the held-out (or training) episodes,
-    each conditioned on its task string; no simulator, so `use_ray` is not needed."""
+    each conditioned on its task string, in the dataset's units (the policy un-normalises its
+    predictions); no simulator, so `use_ray` is not needed."""
     from platform.data import keys as K
     from platform.data.lerobot import LeRobotDataset
 
@@ -90,7 +91,8 @@ def report(result: dict) -> list[str]:
     """Action errors and where they were measured."""
     m = result["metrics"]
     return [f"[eval] lerobot open loop on {m['eval/num_windows']} windows of the {result['split']} episodes: "
-            f"action mse {m['eval/action_mse']:.4f}, mae {m['eval/action_mae']:.4f} ({m['eval/wall_s']:.0f}s)"]
+            f"action mse {m['eval/action_mse']:.4f}, mae {m['eval/action_mae']:.4f} in the dataset's units "
+            f"({m['eval/wall_s']:.0f}s)"]
 
 
 BENCHMARK = Benchmark(

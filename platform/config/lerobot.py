@@ -11,6 +11,9 @@ from dataclasses import dataclass
 
 from platform.config.calvin import episode_window_checks
 
+# the modes models/policy.py:norm_params implements (named here too: a config loads no torch)
+NORM_MODES = ("IDENTITY", "MEAN_STD", "MIN_MAX")
+
 
 @dataclass
 class LeRobotDataConfig:
@@ -47,6 +50,14 @@ class LeRobotDataConfig:
     image_size_gripper: int = 0
     tolerance_s: float = 1e-4  # max distance of a decoded frame from its timestamp (lerobot's)
     eval_windows: int = 64  # windows scored by the offline evaluation
+    # how the policy normalises actions and state, LeRobot's names (docs/lerobot.md,
+    # "Normalisation"): MIN_MAX maps [min, max] to [-1, 1] (the diffusion sampler's range),
+    # MEAN_STD to zero mean and unit std, IDENTITY leaves data already in [-1, 1] as stored
+    action_norm: str = "MIN_MAX"
+    state_norm: str = "MEAN_STD"
+    # where the statistics come from: "auto" = meta/stats.json when it holds the feature, else
+    # computed from the training episodes; "episodes" = always computed from them
+    stats_source: str = "auto"
     use_cache: bool = True  # decoded frames in a memory-mapped cache (False: decode into RAM)
     cache_dir: str = ""  # "" = <path>/.cache_lerobot
 
@@ -65,6 +76,9 @@ class LeRobotDataConfig:
             ("image_size_gripper", self.image_size_gripper >= 0, "must be >= 0"),
             ("tolerance_s", self.tolerance_s > 0, "must be > 0"),
             ("eval_windows", self.eval_windows >= 1, "must be >= 1"),
+            ("action_norm", self.action_norm in NORM_MODES, f"must be one of {list(NORM_MODES)}"),
+            ("state_norm", self.state_norm in NORM_MODES, f"must be one of {list(NORM_MODES)}"),
+            ("stats_source", self.stats_source in ("auto", "episodes"), "must be 'auto' or 'episodes'"),
         )
         for name, ok, why in checks + episode_window_checks(self):
             if not ok:

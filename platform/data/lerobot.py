@@ -23,7 +23,15 @@ import numpy as np
 from platform.config.lerobot import LeRobotDataConfig
 
 from .episodic import EpisodicFrames, flush_memmaps
-from .lerobot_format import INFO_PATH, LeRobotFormatError, LeRobotMeta, read_frames, read_meta
+from .lerobot_format import (
+    INFO_PATH,
+    STATS_PATH,
+    LeRobotFormatError,
+    LeRobotMeta,
+    read_frames,
+    read_meta,
+    read_vector_stats,
+)
 from .lerobot_video import decode_image_rows, decode_video_rows
 from .libero import sparse_label_split
 
@@ -132,6 +140,33 @@ class LeRobotDataset(EpisodicFrames):
         self._index_windows(self.ep_start[rows], np.maximum(0, self.ep_len[rows] - T + 1))
         self._index_runs(rows, T)
         self._stats = self._compute_stats(np.asarray(train, dtype=np.int64))
+        self.normalization = self._add_normalization(self._stats, np.asarray(train, dtype=np.int64))
+
+    def _add_normalization(self, stats: dict, train: np.ndarray) -> dict:
+        """Put the policy's normalisation (stats["action"], stats["robot_obs"]: mode, min, max,
+        mean, std of the selected, zero-padded entries) into `stats`; returns where they came from
+        (what the run's dataset.json records)."""
+        cfg = self.cfg
+        rows = train if len(train) else np.arange(len(self.episodes))
+        take = np.concatenate([self.ep_start[r] + np.arange(self.ep_len[r]) for r in rows])
+        source = {}
+        for name, key, indices, dim, mode, what, values in (
+                ("action", cfg.action_key, cfg.action_indices, cfg.action_dim, cfg.action_norm, "action",
+                 self.actions),
+                ("robot_obs", cfg.state_key, cfg.state_indices, cfg.state_dim, cfg.state_norm, "state",
+                 self.robot_obs)):
+            stored = read_vector_stats(self.meta.root, key) if key and cfg.stats_source == "auto" else None
+            if stored is not None:  # padded entries get 0 everywhere: a constant, left unscaled
+                entry = {n: _select(v[None], indices, dim, key, what)[0] for n, v in stored.items()}
+                source[name] = STATS_PATH
+            else:
+                v = np.asarray(values[take], dtype=np.float64)
+                entry = {"min": v.min(0), "max": v.max(0), "mean": v.mean(0), "std": v.std(0)}
+                source[name] = f"computed from the {len(rows)} training episodes"
+            stats[name] = {**stats.get(name, {}), "mode": mode,
+                           **{n: [float(x) for x in entry[n]] for n in ("min", "max", "mean", "std")}}
+        return {"action": {"mode": cfg.action_norm, "stats": source["action"]},
+                "state": {"mode": cfg.state_norm, "stats": source["robot_obs"]}}
 
     # ---- language: runs of one task_index inside an episode ---------------------------------
     def _index_runs(self, rows: np.ndarray, T: int) -> None:

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"  # lerobot's statistics over the whole dataset (docs/lerobot.md)
 V3_VERSIONS = ("v3.0",)
 V2_VERSIONS = ("v2.1", "v2.0")  # v2.0 differs from v2.1 only in per-episode stats (not read)
 CAMERA_DTYPES = ("video", "image")
@@ -75,6 +76,23 @@ def _load_json(path: Path) -> dict:
         return json.loads(path.read_text())
     except json.JSONDecodeError as err:
         raise LeRobotFormatError(f"{path}: not valid JSON ({err})") from err
+
+
+def read_vector_stats(root: Path, key: str) -> dict[str, np.ndarray] | None:
+    """meta/stats.json's min, max, mean and std of vector feature `key` (float64 (d,) each), or
+    None when the file is absent or does not hold `key`; an entry without them is an error."""
+    path = root / STATS_PATH
+    if not path.is_file():
+        return None
+    entry = _load_json(path).get(key)
+    if entry is None:
+        return None
+    out = {}
+    for name in ("min", "max", "mean", "std"):
+        if name not in entry:
+            raise LeRobotFormatError(f"{path}: {key!r} lacks {name!r} (has {sorted(entry)})")
+        out[name] = np.asarray(entry[name], dtype=np.float64).reshape(-1)
+    return out
 
 
 def read_info(root: Path) -> dict:

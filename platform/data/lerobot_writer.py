@@ -3,9 +3,13 @@
 parquet frame tables and one MP4 per camera and file (PyAV).
 
 The tests build their datasets with it, and it converts any recorded episodes into the format.
-The default codec, libx264rgb at crf 0 with rgb24 frames, is lossless, so decoded frames equal
-the written ones; lerobot's own default is `codec="libsvtav1", pix_fmt="yuv420p", crf=30`.
-Statistics (`meta/stats.json`, `stats/...` columns) are not written: the reader does not use them.
+The default codec, h264 with yuv420p frames, is one lerobot's tools decode and re-encode
+(`lerobot-edit-dataset`); `**LOSSLESS` (libx264rgb, crf 0, rgb24) keeps every pixel, and
+lerobot's own default is `codec="libsvtav1", pix_fmt="yuv420p", crf=30`. info.json records the
+stream's codec and pixel format as lerobot does (read back from the written file).
+Statistics are written in lerobot's layout (docs/lerobot.md, "Statistics"): per episode (v3.0:
+`stats/<feature>/<stat>` columns of the episodes table; v2.1: meta/episodes_stats.jsonl) and
+aggregated over the dataset (meta/stats.json), as lerobot's compute_stats.py computes them.
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 CHUNKS_SIZE = 1000
+LOSSLESS = {"codec": "libx264rgb", "pix_fmt": "rgb24", "crf": 0}  # decoded frames equal the written
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # lerobot's DEFAULT_QUANTILES, written as q01 .. q99
 
 
 @dataclass
@@ -50,6 +56,80 @@ def encode_video(path: Path, frames: np.ndarray, fps: int, codec: str, pix_fmt: 
                 out.mux(packet)
         for packet in stream.encode():
             out.mux(packet)
+
+
+def probe_video(path: Path) -> tuple[str, str]:
+    """(codec, pix_fmt) of the first video stream of `path`, as lerobot's get_video_info reads them."""
+    import av
+
+    with av.open(str(path)) as f:
+        stream = f.streams.video[0]
+        return stream.codec_context.codec.canonical_name, stream.codec_context.pix_fmt
+
+
+def feature_stats(values: np.ndarray, camera: bool) -> dict[str, np.ndarray]:
+    """lerobot's statistics of one feature over one episode: min, max, mean, std, count and the
+    QUANTILES; a camera's per channel over all pixels, in [0, 1], shaped (3, 1, 1)."""
+    n = len(values)
+    x = (np.asarray(values, np.float64).reshape(-1, 3) / 255.0 if camera
+         else np.asarray(values, np.float64).reshape(n, -1))
+    out = {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([n])}
+    for q in QUANTILES:  # lerobot: quantiles of fewer than 2 samples are the mean
+        out[f"q{int(q * 100):02d}"] = np.quantile(x, q, axis=0) if len(x) >= 2 else out["mean"].copy()
+    if camera:
+        out = {k: v if k == "count" else v.reshape(3, 1, 1) for k, v in out.items()}
+    return out
+
+
+def aggregate_stats(per_episode: list[dict[str, dict[str, np.ndarray]]]) -> dict[str, dict[str, np.ndarray]]:
+    """Dataset statistics from per-episode ones, as lerobot's aggregate_stats: min of mins, max of
+    maxes, count-weighted mean, pooled variance, count-weighted quantiles."""
+    out = {}
+    for key in per_episode[0]:
+        s = [ep[key] for ep in per_episode]
+        counts = np.stack([x["count"] for x in s]).astype(np.float64)
+        total = counts.sum(0)
+        w = counts.reshape(len(s), *([1] * s[0]["mean"].ndim))
+        mean = (np.stack([x["mean"] for x in s]) * w).sum(0) / total
+        var = ((np.stack([x["std"] for x in s]) ** 2 + (np.stack([x["mean"] for x in s]) - mean) ** 2) * w).sum(0)
+        out[key] = {"min": np.min([x["min"] for x in s], 0), "max": np.max([x["max"] for x in s], 0),
+                    "mean": mean, "std": np.sqrt(var / total), "count": total.astype(np.int64)}
+        for q in (k for k in s[0] if k.startswith("q")):
+            out[key][q] = (np.stack([x[q] for x in s]) * w).sum(0) / total
+    return out
+
+
+def _as_lists(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, list]]:
+    """Statistics as JSON (lerobot's serialize_dict: arrays -> nested lists)."""
+    return {k: {n: np.asarray(v).tolist() for n, v in d.items()} for k, d in stats.items()}
+
+
+def _hf_features(features: dict) -> dict:
+    """The `datasets` Features (to_dict form) of the frame table columns, lerobot's
+    get_hf_features_from_features: what the parquet's "huggingface" schema metadata holds."""
+    out = {}
+    for key, ft in features.items():
+        if ft["dtype"] == "video":
+            continue
+        if ft["dtype"] == "image":
+            out[key] = {"_type": "Image"}
+        elif ft["shape"] == [1]:
+            out[key] = {"dtype": ft["dtype"], "_type": "Value"}
+        else:
+            out[key] = {"feature": {"dtype": ft["dtype"], "_type": "Value"}, "length": ft["shape"][0],
+                        "_type": "Sequence"}
+    return out
+
+
+def _episode_stats(e: Episode, ep: int, first_index: int, fps: int, task_index: dict[str, int]) -> dict:
+    """Per-episode statistics of every feature (cameras, vectors, the bookkeeping columns)."""
+    n = len(e)
+    columns = {**{k: np.asarray(v, np.float32).reshape(n, -1) for k, v in e.vectors.items()},
+               "timestamp": (np.arange(n) / fps).astype(np.float32), "frame_index": np.arange(n),
+               "episode_index": np.full(n, ep), "index": first_index + np.arange(n),
+               "task_index": np.array([task_index[t] for t in e.task_list()])}
+    return {**{k: feature_stats(f, camera=True) for k, f in e.frames.items()},
+            **{k: feature_stats(v, camera=False) for k, v in columns.items()}}
 
 
 def _png(img: np.ndarray) -> bytes:
@@ -91,11 +171,11 @@ def _frame_table(eps: list[tuple[int, Episode]], first_index: int, fps: int, tas
 
 
 def write_lerobot_dataset(root: str | Path, episodes: list[Episode], fps: int = 10, version: str = "v3.0",
-                          codec: str = "libx264rgb", pix_fmt: str = "rgb24", crf: int = 0,
+                          codec: str = "h264", pix_fmt: str = "yuv420p", crf: int = 18,
                           episodes_per_file: int = 1000, image_keys: tuple[str, ...] = ()) -> Path:
     """Write `episodes` (indices 0, 1, ...) under `root`; cameras in `image_keys` are stored as
-    PNG images in the frame tables, the others as videos. v3.0 puts `episodes_per_file`
-    episodes in each data and video file. Returns `root`."""
+    PNG images in the frame tables, the others as videos (`**LOSSLESS` for exact frames). v3.0
+    puts `episodes_per_file` episodes in each data and video file. Returns `root`."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -141,6 +221,8 @@ def write_lerobot_dataset(root: str | Path, episodes: list[Episode], fps: int = 
                     video_path="videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
                     if video_keys else None)
     rows: list[dict] = []
+    per_episode: list[dict] = []
+    hf_meta = {b"huggingface": json.dumps({"info": {"features": _hf_features(features)}}).encode()}
     index = 0
     for g in range(0, len(episodes), per_file):
         group = list(enumerate(episodes))[g : g + per_file]
@@ -148,13 +230,18 @@ def write_lerobot_dataset(root: str | Path, episodes: list[Episode], fps: int = 
                "episode_index": g, "episode_chunk": g // CHUNKS_SIZE}
         data_file = root / info["data_path"].format(**fmt)
         data_file.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(_frame_table(group, index, fps, tasks, image_keys), data_file)
+        table = _frame_table(group, index, fps, tasks, image_keys)
+        pq.write_table(table.replace_schema_metadata(hf_meta), data_file)
         for key in video_keys:
-            encode_video(root / info["video_path"].format(video_key=key, **fmt),
-                         np.concatenate([e.frames[key] for _, e in group]), fps, codec, pix_fmt, crf)
+            path = root / info["video_path"].format(video_key=key, **fmt)
+            encode_video(path, np.concatenate([e.frames[key] for _, e in group]), fps, codec, pix_fmt, crf)
+            # lerobot records the stream's codec and pixel format, not the encoder's name
+            stream_codec, stream_pix_fmt = probe_video(path)
+            features[key]["info"].update({"video.codec": stream_codec, "video.pix_fmt": stream_pix_fmt})
         offset = 0
         for ep, e in group:
             n = len(e)
+            per_episode.append(_episode_stats(e, ep, index, fps, tasks))
             row = {"episode_index": ep, "tasks": list(dict.fromkeys(e.task_list())), "length": n,
                    "data/chunk_index": fmt["chunk_index"], "data/file_index": fmt["file_index"],
                    "dataset_from_index": index, "dataset_to_index": index + n}
@@ -164,6 +251,7 @@ def write_lerobot_dataset(root: str | Path, episodes: list[Episode], fps: int = 
                             f"videos/{key}/from_timestamp": offset / fps,
                             f"videos/{key}/to_timestamp": (offset + n) / fps})
             row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
+            row.update({f"stats/{k}/{n}": v for k, d in _as_lists(per_episode[-1]).items() for n, v in d.items()})
             rows.append(row)
             index, offset = index + n, offset + n
     if v3:
@@ -178,5 +266,9 @@ def write_lerobot_dataset(root: str | Path, episodes: list[Episode], fps: int = 
             "".join(json.dumps({"task_index": i, "task": t}) + "\n" for t, i in tasks.items()))
         (root / "meta" / "episodes.jsonl").write_text("".join(
             json.dumps({k: r[k] for k in ("episode_index", "tasks", "length")}) + "\n" for r in rows))
+        (root / "meta" / "episodes_stats.jsonl").write_text("".join(
+            json.dumps({"episode_index": r["episode_index"], "stats": _as_lists(st)}) + "\n"
+            for r, st in zip(rows, per_episode, strict=True)))
+    (root / "meta" / "stats.json").write_text(json.dumps(_as_lists(aggregate_stats(per_episode)), indent=4))
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     return root

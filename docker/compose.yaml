@@ -3,7 +3,9 @@
 #   cp docker/.env.example docker/.env      # then edit passwords and binds
 #   docker build -f docker/Dockerfile -t mdt-platform:cpu .
 #   docker compose -f docker/compose.yaml up -d --scale ray-worker=4
-# MLflow UI: http://127.0.0.1:5000 (bound to localhost unless BIND_ADDRESS says otherwise).
+# MLflow UI: http://127.0.0.1:5000 (bound to localhost unless MLFLOW_BIND_ADDRESS says otherwise).
+# Ray's client port (10001) and dashboard (8265, whose job submission runs any code, without a
+# login) bind to localhost whatever MLFLOW_BIND_ADDRESS is; only RAY_BIND_ADDRESS opens them.
 # Run a pipeline on the cluster from the host or any container:
 #   docker compose -f docker/compose.yaml run --rm client \
 #     python -m platform.pipeline pipelines/nightly.yaml
@@ -47,7 +49,7 @@ services:
     volumes:
       - mlartifacts:/mlartifacts
     ports:
-      - "${BIND_ADDRESS:-127.0.0.1}:${MLFLOW_PORT:-5000}:5000"
+      - "${MLFLOW_BIND_ADDRESS:-127.0.0.1}:${MLFLOW_PORT:-5000}:5000"
     depends_on:
       postgres:
         condition: service_healthy
@@ -64,8 +66,10 @@ services:
       <<: *platform-env
       RAY_HEAD_CPUS: ${RAY_HEAD_CPUS:-0}
     ports:
-      - "${BIND_ADDRESS:-127.0.0.1}:10001:10001"   # Ray client (ray://)
-      - "${BIND_ADDRESS:-127.0.0.1}:8265:8265"     # Ray dashboard / job submission
+      # remote code execution for whoever reaches them: localhost only, unless RAY_BIND_ADDRESS
+      # is set on purpose (a firewalled cluster network); containers use ray://ray-head:10001
+      - "${RAY_BIND_ADDRESS:-127.0.0.1}:10001:10001"   # Ray client (ray://)
+      - "${RAY_BIND_ADDRESS:-127.0.0.1}:8265:8265"     # Ray dashboard / job submission
     shm_size: 2gb
 
   ray-worker:

@@ -49,17 +49,20 @@ def describe_dataset(dataset: Any, name: str, source: str) -> dict:
             "label_fraction": round(lang / max(1, vis), 5)}
 
 
+def send_dataset(tracker: Tracker, run_id: str, description: dict, context: str = "training") -> None:
+    """Log a dataset description (describe_dataset) as an MLflow dataset input of the run;
+    raises what the server raises (RunTracking keeps it owed, log_dataset skips it)."""
+    from mlflow.entities import Dataset, DatasetInput, InputTag
+
+    profile = {k: v for k, v in description.items() if k not in ("name", "digest", "source")}
+    dataset = Dataset(name=description["name"], digest=description["digest"], source_type="local",
+                      source=json.dumps({"uri": description["source"]}), profile=json.dumps(profile))
+    tracker.client.log_inputs(run_id, datasets=[DatasetInput(dataset, [InputTag("mlflow.data.context", context)])])
+
+
 def log_dataset(tracker: Tracker, run_id: str, description: dict, context: str = "training") -> None:
-    """Log a dataset description (describe_dataset) as an MLflow dataset input of the run."""
-    def log() -> None:
-        from mlflow.entities import Dataset, DatasetInput, InputTag
-
-        profile = {k: v for k, v in description.items() if k not in ("name", "digest", "source")}
-        dataset = Dataset(name=description["name"], digest=description["digest"], source_type="local",
-                          source=json.dumps({"uri": description["source"]}), profile=json.dumps(profile))
-        tracker.client.log_inputs(run_id, datasets=[DatasetInput(dataset, [InputTag("mlflow.data.context", context)])])
-
-    _best_effort("dataset input", log)
+    """send_dataset, best effort (a server that does not take it is reported and skipped)."""
+    _best_effort("dataset input", send_dataset, tracker, run_id, description, context)
 
 
 def log_dataset_file(tracker: Tracker, run_id: str, run_dir: str | Path) -> None:

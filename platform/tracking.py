@@ -13,6 +13,7 @@ training.
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,17 @@ MODEL_TRAINING = "custom_model_development"
 
 class TrackingUnavailable(RuntimeError):
     """The tracking server does not answer (the message names the URI and the way out)."""
+
+
+# run_exists retries a failed lookup after each of these waits: about 3.5 s in all, which rides
+# out a server restart or a proxy's brief 503s; one failed lookup must never start a new run
+RUN_CHECK_BACKOFF_S = (0.5, 1.0, 2.0)
+
+
+def run_missing(err: BaseException) -> bool:
+    """Whether `err` is the store saying "this run does not exist" (MLflow's
+    RESOURCE_DOES_NOT_EXIST, sent with HTTP 404), not a failure to answer."""
+    return getattr(err, "error_code", None) == "RESOURCE_DOES_NOT_EXIST"
 
 
 def local_store_uri() -> str:
@@ -115,13 +127,26 @@ class Tracker:
         run = self.client.create_run(self.experiment_id, run_name=name, tags=all_tags)
         return run.info.run_id
 
-    def run_exists(self, run_id: str) -> bool:
-        """Whether `run_id` is a run in this store."""
-        try:
-            self.client.get_run(run_id)
-            return True
-        except Exception:
-            return False
+    def run_exists(self, run_id: str, retry_s: tuple[float, ...] = RUN_CHECK_BACKOFF_S) -> bool:
+        """Whether `run_id` is a run in this store: False only when the store says it does not
+        exist; any other error (a 503, a timeout) is retried after each of `retry_s`, then
+        TrackingUnavailable naming the server and the run."""
+        for attempt, delay in enumerate((*retry_s, None)):
+            try:
+                self.client.get_run(run_id)
+                return True
+            except Exception as err:  # noqa: BLE001 - sorted below; only "missing" answers False
+                if run_missing(err):
+                    return False
+                if delay is None:
+                    first = (str(err).strip().splitlines() or [type(err).__name__])[0][:300]
+                    raise TrackingUnavailable(
+                        f"MLflow tracking server {self.uri}: could not tell whether run {run_id} "
+                        f"exists ({attempt + 1} tries over {sum(retry_s):g} s; last error "
+                        f"{type(err).__name__}: {first}); a new run is only started for a run "
+                        f"the server says does not exist. Retry when the server answers") from err
+                time.sleep(delay)
+        raise AssertionError("unreachable")
 
     def log_params(self, run_id: str, params: dict[str, Any]) -> None:
         """Log a flat dict of params (values stringified; MLflow batches of 100)."""
@@ -210,7 +235,9 @@ def log_run_record(tracker: Tracker, run_id: str, config_yaml: str) -> None:
 def resume_or_start_run(tracker: Tracker, id_file: Path, name: str, tags: dict[str, str] | None = None,
                         parent_run_id: str | None = None, resume: bool = True) -> tuple[str, bool]:
     """The run whose id `id_file` records, if `resume` and it still exists; else a new run whose
-    id is written there (atomically). Returns (run id, whether it is new)."""
+    id is written there (atomically). Returns (run id, whether it is new). Only a run the store
+    says does not exist is replaced: a server that fails to answer is TrackingUnavailable
+    (`Tracker.run_exists`), never a second run."""
     if resume and id_file.is_file():
         run_id = id_file.read_text().strip()
         if run_id and tracker.run_exists(run_id):

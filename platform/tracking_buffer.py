@@ -63,7 +63,7 @@ class RunTracking:
         self.state = read_state(self.dir) or {
             "uri": tracker.uri, "experiment": tracker.experiment, "run_id": run_id,
             "run_name": run_name, "tags": dict(tags or {}), "run_dir": str(run_dir),
-            "sent_bytes": 0, "artifacts": [], "status": None}
+            "sent_bytes": 0, "inputs": [], "artifacts": [], "status": None}
         self._save()
         self.journal_path = self.dir / JOURNAL
         self._journal = MetricsJournal(self.journal_path)
@@ -89,6 +89,17 @@ class RunTracking:
         with self._lock:
             self.state["artifacts"].append([str(Path(path).resolve()), artifact_path])
             self._save()
+
+    def log_dataset_file(self, run_dir: str | Path) -> None:
+        """Owe the run's dataset input, from the `dataset.json` its training wrote (if any);
+        sent by `finish` (or `replay_run_dir`), so an outage at the end of a run loses nothing."""
+        from platform.dashboard import DATASET_FILE
+
+        path = Path(run_dir) / DATASET_FILE
+        if path.is_file():
+            with self._lock:
+                self.state.setdefault("inputs", []).append(json.loads(path.read_text()))
+                self._save()
 
     def log_checkpoint(self, ckpt_dir: str | Path) -> None:
         """Owe the checkpoint files `load_policy` needs, under `checkpoint/`."""
@@ -118,7 +129,8 @@ class RunTracking:
             synced = not self.last_error
         if not synced:
             self.log(f"[tracking] {self.tracker.uri} did not take everything ({self.last_error or 'unreachable'}); "
-                     f"{self.pending_bytes()} bytes of metrics, {len(self.state['artifacts'])} artifacts and "
+                     f"{self.pending_bytes()} bytes of metrics, {len(self.state['artifacts'])} artifacts, "
+                     f"{len(self.state.get('inputs', []))} dataset inputs and "
                      f"the run's status stay in {self.dir}; send them later with: "
                      f"python -m platform.replay {self.state['run_dir']}")
         return synced
@@ -253,9 +265,16 @@ def _send_journal(tracker: Tracker, run_id: str, journal: Path, state: dict, loc
 
 
 def _send_owed(tracker: Tracker, state: dict, lock: threading.Lock, save: Callable[[], None]) -> str:
-    """Upload the owed artifacts, then the owed status; '' when done, else the error (and
-    what failed stays owed)."""
+    """Upload the owed dataset inputs and artifacts, then the owed status; '' when done, else
+    the error (and what failed stays owed)."""
+    from platform.dashboard import send_dataset
+
     try:
+        while state.get("inputs"):  # a state.json of an earlier version owes none
+            send_dataset(tracker, state["run_id"], state["inputs"][0])
+            with lock:
+                state["inputs"].pop(0)
+                save()
         while state["artifacts"]:
             path, artifact_path = state["artifacts"][0]
             if Path(path).exists():  # a checkpoint pruned since is no longer owed

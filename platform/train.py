@@ -8,6 +8,7 @@ checkpoints, evaluates the final EMA weights with the benchmark's protocol (unle
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import sys
 import time
@@ -20,6 +21,7 @@ from platform.config import ExperimentConfig, dump_yaml
 from platform.paths import resolve_path
 
 MetricsFn = Callable[[dict[str, float], int], None]
+NO_SPACE_EXIT = 3  # a full disk (1: a non-finite loss, 2: bad input or a missing server)
 
 
 def default_run_dir(cfg: ExperimentConfig) -> Path:
@@ -77,7 +79,9 @@ def _make_callback(cfg, run_dir: Path, config_yaml: str, stats: dict, on_metrics
             write(
                 run_dir / "checkpoints", step,
                 {**module.export_weights(), "policy": cfg.policy, "model_preset": cfg.model_preset},
-                config_yaml, stats, trainer_save=lambda p: trainer.save_checkpoint(p),
+                # the full state (optimiser, scheduler, EMA), which --resume needs; saying so
+                # also silences Lightning's "`weights_only` was not set" line at every save
+                config_yaml, stats, trainer_save=lambda p: trainer.save_checkpoint(p, weights_only=False),
             )
 
         def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
@@ -172,7 +176,9 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: Metri
     module = (ddp.module if ddp else PolicyModule)(policy, cfg.train, cfg.seed)
 
     ckpt_path, start_step = None, 0
-    last = latest_checkpoint(run_dir / "checkpoints")
+    # the newest complete checkpoint (an incomplete newer one is named and skipped); a fresh
+    # run does not look, since a damaged old checkpoint is no reason to refuse to start over
+    last = latest_checkpoint(run_dir / "checkpoints") if resume or ddp is not None else None
     if ddp is not None:  # a gang restarted by Ray Train resumes from the checkpoint it registered
         resume, last = ddp.resume_point(resume, last)
     if resume and last is not None and (last / "trainer.ckpt").is_file():
@@ -208,7 +214,9 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, on_metrics: Metri
     if ddp is not None:
         trainer = ddp.prepare(trainer)
     try:
-        trainer.fit(module, train_dataloaders=loader, ckpt_path=ckpt_path)
+        # trainer.ckpt is our own file, written by this loop (optimiser, scheduler, EMA state:
+        # not tensors only), so unpickling it in full (weights_only=False) is the right load
+        trainer.fit(module, train_dataloaders=loader, ckpt_path=ckpt_path, weights_only=False)
     except NonFiniteError as err:  # log what the failing step computed (NaN included), then stop
         if on_metrics is not None:
             on_metrics(err.metrics, err.step)
@@ -254,7 +262,10 @@ def write_dataset_description(run_dir: Path, cfg: ExperimentConfig, dataset) -> 
                  or cfg.data.benchmark)
     name = f"{cfg.data.benchmark}:{Path(source).parent.name}/{Path(source).name}"
     try:
-        text = json.dumps(describe_dataset(dataset, name, source), indent=1)
+        description = describe_dataset(dataset, name, source)
+        if getattr(dataset, "normalization", None):  # the policy's modes and whose statistics (LeRobot)
+            description["normalization"] = dataset.normalization
+        text = json.dumps(description, indent=1)
     except Exception as err:  # noqa: BLE001 - a reader without these attributes still trains
         print(f"[train] {run_dir / DATASET_FILE} not written ({type(err).__name__}: {err})", flush=True)
         return
@@ -306,6 +317,13 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, DatasetError, DirLockedError, TrackingUnavailable, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:
+        if err.errno != errno.ENOSPC:
+            raise
+        from platform.checkpoint import no_space_error
+
+        print(f"error: {no_space_error(err, run_dir)}", file=sys.stderr)  # the state on disk is intact
+        return NO_SPACE_EXIT
     except Exception as err:
         # checked through sys.modules: importing them here (torch, lightning) would delay
         # the one-line report of a missing tracking server by seconds
@@ -319,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _tracked_main(cfg: ExperimentConfig, run_dir: Path, args: argparse.Namespace) -> int:
     """`main` inside the run-dir lock: one MLflow run, its metrics through RunTracking."""
-    from platform.dashboard import log_dataset_file, system_metrics
+    from platform.dashboard import system_metrics
     from platform.tracking import log_run_record, numeric, resume_or_start_run, tracker_for
     from platform.tracking_buffer import RunTracking
 
@@ -335,14 +353,17 @@ def _tracked_main(cfg: ExperimentConfig, run_dir: Path, args: argparse.Namespace
         with system_metrics(tracker.uri, run_id):
             result = run_experiment(cfg, run_dir, resume=args.resume, evaluate=not args.no_eval,
                                     on_metrics=tracking.log_metrics)
-        log_dataset_file(tracker, run_id, run_dir)
+        tracking.log_dataset_file(run_dir)  # owed like the checkpoint: an outage now loses nothing
         if "metrics" in result:
             tracking.log_metrics(numeric(result["metrics"]), cfg.train.max_steps)
         tracking.log_checkpoint(result["checkpoint"])
         if (run_dir / "videos").is_dir():
             tracking.log_artifact(run_dir / "videos", "videos")  # the rollout videos
     except BaseException:
-        tracking.finish("FAILED")  # bounded by flush_timeout_s, never by the server
+        try:
+            tracking.finish("FAILED")  # bounded by flush_timeout_s, never by the server
+        except OSError as err:  # a full disk refuses the journal's state too: report the first error
+            print(f"[tracking] the journal's state was not saved ({err})", file=sys.stderr, flush=True)
         raise
     synced = tracking.finish("FINISHED")
     print(json.dumps(result.get("metrics", {}), indent=1))

@@ -23,15 +23,30 @@ def test_compose_has_the_lab_services_with_localhost_binds_and_volumes():
     mlflow = services["mlflow"]
     assert mlflow["command"] == ["mlflow"] and "postgres" in mlflow["depends_on"]
     assert any("mlartifacts:/mlartifacts" in v for v in mlflow["volumes"])
-    for name in ("mlflow", "ray-head"):
-        for port in services[name]["ports"]:
-            assert port.startswith("${BIND_ADDRESS:-127.0.0.1}:"), (name, port)
+    for port in services["mlflow"]["ports"]:
+        assert port.startswith("${MLFLOW_BIND_ADDRESS:-127.0.0.1}:"), port
     assert "replicas" in services["ray-worker"]["deploy"]
     assert "pgdata" in _compose()["volumes"]
     entry = (DOCKER / "entrypoint.sh").read_text()
     assert "postgresql+psycopg2://" in entry and "--artifacts-destination /mlartifacts" in entry
     for role in ("mlflow)", "ray-head)", "ray-worker)", "scheduler)"):
         assert role in entry
+
+
+def test_rays_ports_are_published_apart_from_mlflows_and_only_on_localhost_by_default():
+    services = _compose()["services"]
+    published = {name: svc.get("ports", []) for name, svc in services.items()}
+    ray_ports = published.pop("ray-head")
+    # the client port and the dashboard (its job submission runs any code, without a login)
+    assert {p.rsplit(":", 1)[-1] for p in ray_ports} == {"10001", "8265"}
+    for port in ray_ports:
+        assert port.startswith("${RAY_BIND_ADDRESS:-127.0.0.1}:"), port
+    for name, ports in published.items():  # no other service publishes Ray's ports, or shares a bind
+        for port in ports:
+            assert not port.endswith((":10001", ":8265")) and "RAY_BIND_ADDRESS" not in port, (name, port)
+    assert "${BIND_ADDRESS" not in (DOCKER / "compose.yaml").read_text()  # one bind for both: gone
+    example = (DOCKER / ".env.example").read_text()
+    assert "MLFLOW_BIND_ADDRESS=127.0.0.1" in example and "RAY_BIND_ADDRESS=127.0.0.1" in example
 
 
 def test_images_and_python_packages_are_pinned():
@@ -71,6 +86,14 @@ def test_docker_compose_config_validates():
     assert resolved["services"]["postgres"]["environment"]["POSTGRES_PASSWORD"] == "s3cret-for-the-test"
     assert resolved["services"]["mlflow"]["ports"]
     assert "127.0.0.1" in str(resolved["services"]["mlflow"]["ports"][0])
+    # opening MLflow to the network leaves Ray's ports on localhost
+    out = subprocess.run(cli + ["-f", str(DOCKER / "compose.yaml"), "config"], capture_output=True, text=True,
+                         cwd=PROJECT_ROOT, timeout=120, env={**env, "MLFLOW_BIND_ADDRESS": "0.0.0.0"})
+    assert out.returncode == 0, out.stderr
+    resolved = yaml.safe_load(out.stdout)
+    assert "0.0.0.0" in str(resolved["services"]["mlflow"]["ports"][0])
+    ray_ports = [str(p) for p in resolved["services"]["ray-head"]["ports"]]  # strings or dicts
+    assert len(ray_ports) == 2 and all("127.0.0.1" in p and "0.0.0.0" not in p for p in ray_ports), ray_ports
 
 
 def test_compose_has_no_fallback_password_and_refuses_to_start_without_one():

@@ -244,10 +244,10 @@ class PipelineRunner:
         if not path.is_file():
             return
         old = path.read_text().strip()
-        try:
-            run = self.tracker.client.get_run(old)
-        except Exception:
+        # retried like every run lookup: a brief 503 must not leave the dead run RUNNING
+        if not old or not self.tracker.run_exists(old):
             return
+        run = self.tracker.client.get_run(old)
         if run.info.status == "RUNNING":
             self.tracker.end_run(old, "KILLED")
             for child in self.tracker.client.search_runs(

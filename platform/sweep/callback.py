@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 from platform.config import from_yaml
-from platform.dashboard import log_dataset_file
 from platform.files import atomic_write_text
 from platform.sweep.spec import setting_label
 from platform.sweep.trials import RUN_ID_FILE, read_plan
@@ -30,7 +29,7 @@ def trial_tracker(tracker: Any, parent_id: str, sweep_dir: Path) -> Any:
     """A `ray.tune.Callback` that mirrors the sweep's trials as MLflow child runs."""
     from ray import tune
 
-    from platform.tracking import PARENT_TAG, log_run_record
+    from platform.tracking import PARENT_TAG, TrackingUnavailable, log_run_record
 
     runs_file = sweep_dir / "mlflow_runs.json"
 
@@ -51,9 +50,16 @@ def trial_tracker(tracker: Any, parent_id: str, sweep_dir: Path) -> Any:
             seed = trial.config["trial"]["seed"]
             name = f"{label},seed={seed}" if seed >= 0 else f"{label},trial={trial.trial_id}"
             tags = {"kind": "trial", PARENT_TAG: parent_id, "sweep.setting": label, "sweep.key": key}
-            offline = False
+            offline, known = False, self.runs.get(key)
             try:
-                if not (key in self.runs and tracker.run_exists(self.runs[key])):
+                exists = known is not None and tracker.run_exists(known)
+            except TrackingUnavailable as err:
+                # the server never said the run is gone: keep it (its journal sends later);
+                # a new run here would split the trial's history in two
+                print(f"[sweep] trial {key}: keeping MLflow run {known}; {err}", flush=True)
+                exists = True
+            try:
+                if not exists:
                     run_id = tracker.start_run(name, parent_run_id=parent_id, tags={k: v for k, v in tags.items()
                                                                                    if k != PARENT_TAG})
                     log_run_record(tracker, run_id, plan.config_yaml)
@@ -92,8 +98,7 @@ def trial_tracker(tracker: Any, parent_id: str, sweep_dir: Path) -> Any:
                     journal.log_artifact(run_dir / name)
             if (run_dir / "videos").is_dir():  # the trial's rollout videos, under videos/
                 journal.log_artifact(run_dir / "videos", "videos")
-            if not journal.offline:
-                log_dataset_file(tracker, journal.run_id, run_dir)
+            journal.log_dataset_file(run_dir)  # owed like the artifacts: an outage loses nothing
             if result.get("checkpoint") and Path(result["checkpoint"]).is_dir():
                 journal.log_checkpoint(result["checkpoint"])
             journal.finish("FINISHED")

@@ -18,7 +18,7 @@ from platform.paths import PROJECT_ROOT
 LAYERS: dict[str, int] = {
     "models": 0,
     "platform": 1,  # the stdlib shim (platform/__init__.py)
-    "platform.paths": 1, "platform.files": 1, "platform.stats": 1, "platform.publish": 1,
+    "platform.paths": 1, "platform.files": 1, "platform.stats": 1, "platform.tdist": 1, "platform.publish": 1,
     "platform.locks": 1, "platform.video": 1,
     "platform.config": 2,
     "platform.calvin": 3, "platform.cluster": 3,

@@ -52,10 +52,10 @@ def report(tmp_path, mlflow_uri):
 def test_report_puts_our_numbers_beside_the_papers_and_flags_the_regression(report):
     html, md = report
     text = md.read_text()
-    # two seeds without per-chain outcomes: the interval is the seeds' bootstrap
-    assert "| mdt | mdt | 2 seeds | 0.450 [0.40, 0.50] |" in text
+    # two seeds (0.4, 0.5) without per-chain outcomes: t on 1 df, 0.45 +- 12.706 x 0.1 / 2
+    assert "| mdt | mdt | 2 seeds | 0.450 [-0.19, 1.09] |" in text
     assert "avg_len=4.410" in text and "tab: MDTV ssl abalations (method=MDT, cla=True, mgf=True)" in text
-    assert "| mdt | eval/avg_len | 0.450 [0.40, 0.50] (n=2 seeds) | 1.025 |" in text and "REGRESSION" in text
+    assert "| mdt | eval/avg_len | 0.450 [-0.19, 1.09] (n=2 seeds) | 1.025 |" in text and "REGRESSION" in text
     assert "![Training loss](training_curves.png)" in text and (md.parent / "nights.png").stat().st_size > 5000
     page = html.read_text()
     assert page.count("data:image/png;base64,") == 2 and '<tr class="bad">' in page

@@ -29,7 +29,7 @@ def test_every_claim_names_paper_rows_that_exist():
     assert paper_difference(claims["encoder_decoder_vs_encoder_free"], tables) == pytest.approx(4.18 - 1.41)
 
 
-def test_verdicts_follow_the_interval_and_the_papers_direction():
+def test_verdicts_follow_the_seed_level_test_and_the_papers_direction():
     units = {"full": _chains(2.0, seed=1), "none": _chains(1.0, seed=2), "same": _chains(1.0, seed=3),
              "worse": _chains(0.4, seed=4)}
     entries = [{"claim": "aux_losses", "treatment": "full", "control": "none"},
@@ -47,6 +47,14 @@ def test_verdicts_follow_the_interval_and_the_papers_direction():
     text = format_card({"rows": list(rows.values())})
     assert "reproduced" in text and "contradicted" in text and "not detected (detectable: " in text
     assert "300 / 300" in text  # n: seeds x chains per arm
+    assert all(r["comparison"]["df"] == 4 for r in rows.values())  # 3 seeds per arm: t on 4 df
+
+
+def test_a_claim_with_one_seed_per_arm_gets_no_verdict_about_settings():
+    units = {"full": _chains(3.0, seeds=1, seed=1), "none": _chains(0.5, seeds=1, seed=2)}
+    (row,) = score([{"claim": "aux_losses", "treatment": "full", "control": "none"}], units)["rows"]
+    assert row["comparison"]["lo"] > 1.0  # the two trained policies clearly differ
+    assert row["verdict"] == "1 seed: compares these two trained policies, not the settings"
 
 
 def test_unknown_claims_and_arms_are_config_errors(tmp_path):

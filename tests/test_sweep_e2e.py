@@ -25,22 +25,23 @@ TINY = [
 ]
 
 
-def _sweep_file(tmp_path):
+def _sweep_file(tmp_path, **extra):
     spec = {
         "name": "tiny_mask",
         "base": "configs/playtable_smoke.yaml",
         "metric": {"name": "eval/avg_len", "mode": "max"},
         "search": {"algorithm": "grid", "seeds": [0]},
         "params": {"model.mgf.mask_ratio": {"grid": [0.5, 1.0]}},
+        **extra,
     }
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(spec))
     return path
 
 
-def _args(tmp_path, uri):
+def _args(tmp_path, uri, **extra):
     sets = TINY + [f"data.root={tmp_path / 'data'}", f"output_dir={tmp_path / 'runs'}", f"tracking.uri={uri}"]
-    return [str(_sweep_file(tmp_path))] + [a for s in sets for a in ("--set", s)]
+    return [str(_sweep_file(tmp_path, **extra))] + [a for s in sets for a in ("--set", s)]
 
 
 def test_dry_run_lists_every_trial_without_running(tmp_path):
@@ -82,7 +83,7 @@ def test_an_unfinished_sweep_exits_1_and_publishes_nothing(tmp_path, monkeypatch
     assert not dest.exists() and "1 of 3 trials finished" in capsys.readouterr().err
 
 
-def test_sweep_runs_trials_tracks_them_and_resumes(tmp_path, mlflow_uri, ray_local):
+def test_sweep_runs_trials_tracks_them_and_resumes(tmp_path, mlflow_uri, ray_local, capsys):
     from mlflow.tracking import MlflowClient
 
     args = _args(tmp_path, mlflow_uri)
@@ -95,7 +96,8 @@ def test_sweep_runs_trials_tracks_them_and_resumes(tmp_path, mlflow_uri, ray_loc
     table = (sweep_dir / "results.md").read_text().split("Per-task")[0]
     # n = seeds x chains, 95 % intervals, and each setting against the reference (the first)
     assert "| mask_ratio=0.5 | 2 (1 x 2) |" in table and "| mask_ratio=1 | 2 (1 x 2) |" in table
-    assert "reference" in table and "Holm-corrected over 1 comparison" in table
+    # one seed per setting: the row compares the two trained policies, never "better"/"worse"
+    assert "reference" in table and "| 1 seed: compares these two trained policies, not the settings |" in table
     rows = {r["label"]: r for r in results["table"]["settings"]}
     assert rows["mask_ratio=0.5"]["reference"] and rows["mask_ratio=1"]["comparison"]["verdict"]
     assert all(len(r["units"]["eval/avg_len"]) == 2 for r in results["rows"])
@@ -131,6 +133,45 @@ def test_sweep_runs_trials_tracks_them_and_resumes(tmp_path, mlflow_uri, ray_loc
     assert sweep_main(args) == 0
     assert [p.stat().st_mtime for p in ckpts] == mtimes
     assert (sweep_dir / "mlflow_parent_run_id").read_text().strip() == parent_id
+
+    # Sequential evaluation over the finished trials (round 1 = their 2 chains): one seed gives
+    # no verdict, so both rows run to the cap, chains 2-3 evaluated from each trial's checkpoint
+    capsys.readouterr()
+    sequential = {"sequential": {"round_chains": 2, "max_chains": 4}}
+    assert sweep_main(_args(tmp_path, mlflow_uri, **sequential)) == 0
+    assert "[sweep] sequential: 8 of 8 chains run (saving 0 % against every seed to max_chains)" \
+        in capsys.readouterr().out
+    results = json.loads((sweep_dir / "results.json").read_text())
+    for row in results["rows"]:
+        assert (sweep_dir / "trials" / row["key"] / "rounds" / "2-3.json").is_file()
+        assert len(row["units"]["eval/avg_len"]) == 4
+        assert row["metrics"]["eval/avg_len"] == pytest.approx(sum(row["units"]["eval/avg_len"]) / 4)
+    table = (sweep_dir / "results.md").read_text().split("Per-task")[0]
+    assert "| mask_ratio=0.5 | 4 (1 x 4) | cap at 4 |" in table
+    assert "| mask_ratio=1 | 4 (1 x 4) | cap: 1 seed at 4 |" in table
+    assert client.get_run(parent_id).data.metrics["sweep/chains_run"] == 8
+    for child in client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent_id}'"):
+        assert child.data.metrics["eval/num_chains"] == 4
+        assert child.data.tags["sweep.stopped"] in ("cap", "cap: 1 seed")
+
+    # A second seed: seed 1 trains and evaluates its rounds; every trial counts the chains
+    # of its setting's stopping point (seed 0's stored chains 2-3 too, or not)
+    capsys.readouterr()
+    assert sweep_main(_args(tmp_path, mlflow_uri, **sequential) + ["--seeds", "0,1"]) == 0
+    out = capsys.readouterr().out
+    results = json.loads((sweep_dir / "results.json").read_text())
+    entries = {e["label"]: e for e in results["table"]["settings"]}
+    assert len(results["rows"]) == 4 and all(len(e["seeds"]) == 2 for e in entries.values())
+    run = 0
+    for row in results["rows"]:
+        entry = entries[f"mask_ratio={row['params']['model.mgf.mask_ratio']:g}"]
+        assert len(row["units"]["eval/avg_len"]) == entry["chains"] in (2, 4)
+        assert (sweep_dir / "trials" / row["key"] / "rounds" / "2-3.json").is_file() == \
+            (row["seed"] == 0 or entry["chains"] == 4)
+        run += entry["chains"]
+        assert f"| {entry['label']} | {2 * entry['chains']} (2 x {entry['chains']}) | {entry['stopped']}" in \
+            (sweep_dir / "results.md").read_text()
+    assert f"[sweep] sequential: {run} of 16 chains run (saving {100 * (1 - run / 16):.0f} % against" in out
 
 
 def test_the_same_file_format_drives_an_optuna_search(tmp_path, mlflow_uri, ray_local):

@@ -24,13 +24,19 @@ def sequence_mode(cfg: ExperimentConfig, default: str) -> str:
 
 
 def eval_chains(cfg: ExperimentConfig, sequences: str) -> list:
-    """The evaluation chains of `cfg` in sequence mode `sequences` (official ones cached)."""
+    """The evaluation chains of `cfg` in sequence mode `sequences` (official ones cached): those
+    with index in [eval.first_chain, eval.first_chain + eval.num_chains), keeping their index.
+
+    Play-table chain i depends on (eval.seed, i) only, so a range is exactly those chains of a
+    full run; CALVIN's official list depends on its length (get_sequences shuffles all of it),
+    so there a range is a slice of the first `first_chain + num_chains` official sequences."""
     from platform.eval.chains import make_chains
 
     ev = cfg.eval
-    return make_chains(sequences, ev.num_chains, ev.chain_length, ev.seed,
-                       cache_dir=resolve_path(cfg.data.root) / ".eval_sequences",
-                       task_set=cfg.env.task_set)
+    chains = make_chains(sequences, ev.first_chain + ev.num_chains, ev.chain_length, ev.seed,
+                         cache_dir=resolve_path(cfg.data.root) / ".eval_sequences",
+                         task_set=cfg.env.task_set)
+    return chains[ev.first_chain:]
 
 
 def evaluate_chains(act_fn: ActFn, chunk_shape: tuple[int, int], cfg: ExperimentConfig,

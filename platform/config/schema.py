@@ -150,6 +150,9 @@ class EvalConfig(Extensible):
     """Evaluation: CALVIN chains (play table or the official calvin_env) and LIBERO suites."""
 
     num_chains: int = 50  # 20 chains cannot tell 0.25 from 0.6 success (Wilson +-0.2)
+    # evaluate the chains with index in [first_chain, first_chain + num_chains): each chain is
+    # the one a full run gives at its index (a sequential sweep's later rounds)
+    first_chain: int = 0
     chain_length: int = 5
     max_steps_per_task: int = 360  # CALVIN's EP_LEN
     execute_steps: int = 10  # actions of each predicted chunk run open-loop (authors' code)
@@ -209,6 +212,8 @@ class EvalConfig(Extensible):
             raise ValueError(f"sequences must be 'auto', 'official' or 'playtable', got {self.sequences!r}")
         if self.record_chains < 0:
             raise ValueError(f"record_chains must be >= 0, got {self.record_chains}")
+        if self.first_chain < 0:
+            raise ValueError(f"first_chain must be >= 0, got {self.first_chain}")
         if self.video_format not in ("auto", "mp4", "gif"):
             raise ValueError(f"video_format must be 'auto', 'mp4' or 'gif', got {self.video_format!r}")
         self._fill_extensions()

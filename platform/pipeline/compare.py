@@ -16,8 +16,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from platform import stats
 from platform.config import ConfigError, read_yaml, suggest
-from platform.stats import compare as compare_units
 from platform.stats import estimate, mean_std
 
 PAPER_FILE = Path(__file__).resolve().parent.parent / "paper_results.yaml"
@@ -161,7 +161,7 @@ def compare_stages(tracker, pipeline: str, run_id: str, stages: list[str], spec,
             per_seed = [u.get(metric, []) for u in units.get(stage, [])]
             verdict = judge(current, [n["values"] for n in earlier], mode, k, min_band, per_seed or None)
             row = {"stage": stage, "metric": metric, "mode": mode, **verdict,
-                   "config_digest": digest}
+                   "config_digest": digest, "values": list(current)}
             if paper is not None and paper_column(metric) in paper:
                 row["paper"] = paper[paper_column(metric)]
                 row["paper_std"] = paper.get(paper_column(metric) + "_std")
@@ -171,7 +171,7 @@ def compare_stages(tracker, pipeline: str, run_id: str, stages: list[str], spec,
             series[f"{stage}|{metric}"] = [
                 {"start": n["start"], "mean": mean_std(n["values"])[0], "n": len(n["values"])}
                 for n in earlier] + [{"start": None, "mean": verdict["current_mean"], "n": len(current)}]
-    effects = [_effect(e, rows, spec, tables, units) for e in params.get("effects") or []]
+    effects = _effects(params.get("effects") or [], rows, spec, tables, units)
     return {"pipeline": pipeline, "run_id": run_id, "k": k, "min_band": min_band,
             "history": history, "rows": rows, "series": series, "effects": effects}
 
@@ -185,36 +185,39 @@ def _paper_ref(spec, stage_name: str) -> dict | None:
         return None
 
 
-def _effect(effect: dict, rows: list[dict], spec, tables: dict, units: dict[str, list[dict]]) -> dict:
-    """Does `better` beat `worse` here as it does in the paper? Within noise when the 95 %
-    interval of our difference includes 0 (per-chain outcomes when there are units, else the
-    larger of the two seed spreads)."""
-    metric = effect.get("metric", "eval/avg_len")
-    by = {(r["stage"], r["metric"]): r for r in rows}
-    a, b = by.get((effect["better"], metric)), by.get((effect["worse"], metric))
-    out = {"better": effect["better"], "worse": effect["worse"], "metric": metric}
-    if a is None or b is None:
-        return {**out, "status": "missing"}
-    ours = a["current_mean"] - b["current_mean"]
-    out["ours"] = ours
-    ra, rb = _paper_ref(spec, effect["better"]), _paper_ref(spec, effect["worse"])
-    col = paper_column(metric)
-    if ra and rb:
-        pa, pb = paper_row(ra, tables), paper_row(rb, tables)
-        if col in pa and col in pb:
-            out["paper"] = pa[col] - pb[col]
-    ua = [u.get(metric, []) for u in units.get(effect["better"], [])]
-    ub = [u.get(metric, []) for u in units.get(effect["worse"], [])]
-    if any(len(x) for x in ua) and any(len(x) for x in ub):
-        c = compare_units(ua, ub)
-        out.update(lo=c.lo, hi=c.hi)
-        within = c.lo <= 0 <= c.hi
-    else:
-        within = abs(ours) <= max(a.get("current_std") or 0.0, b.get("current_std") or 0.0)
-    if "paper" not in out:
-        out["status"] = "no paper value"
-    elif within:
-        out["status"] = "within noise"
-    else:
-        out["status"] = "agrees" if (ours > 0) == (out["paper"] > 0) else "disagrees"
+def _effects(effects: list[dict], rows: list[dict], spec, tables: dict,
+             units: dict[str, list[dict]]) -> list[dict]:
+    """Does `better` beat `worse` here as it does in the paper? Each effect's difference is
+    Welch's t on the two stages' seed means (per-chain outcomes when there are units, else the
+    seeds' values), judged by the one verdict rule (platform.stats.verdicts, Holm over the
+    effects) in the paper's direction: agrees, disagrees, or within noise."""
+    out, raw, modes = [], {}, {}
+    for i, effect in enumerate(effects):
+        metric = effect.get("metric", "eval/avg_len")
+        by = {(r["stage"], r["metric"]): r for r in rows}
+        a, b = by.get((effect["better"], metric)), by.get((effect["worse"], metric))
+        entry = {"better": effect["better"], "worse": effect["worse"], "metric": metric}
+        out.append(entry)
+        if a is None or b is None:
+            entry["status"] = "missing"
+            continue
+        entry["ours"] = a["current_mean"] - b["current_mean"]
+        ra, rb = _paper_ref(spec, effect["better"]), _paper_ref(spec, effect["worse"])
+        col = paper_column(metric)
+        if ra and rb:
+            pa, pb = paper_row(ra, tables), paper_row(rb, tables)
+            if col in pa and col in pb:
+                entry["paper"] = pa[col] - pb[col]
+        arms = []
+        for stage, row in ((effect["better"], a), (effect["worse"], b)):
+            per_seed = [u.get(metric, []) for u in units.get(stage, [])]
+            arms.append(per_seed if any(len(x) for x in per_seed) else [[v] for v in row["values"]])
+        raw[i] = stats.compare(*arms)
+        modes[i] = "min" if entry.get("paper", 1.0) < 0 else "max"  # "better" = the paper's side
+    judged = stats.verdicts(raw, modes) if raw else {}
+    words = {"better": "agrees", "worse": "disagrees", stats.NO_DIFFERENCE: "within noise"}
+    for i, c in judged.items():
+        entry = out[i]
+        entry.update(lo=c.lo, hi=c.hi, p_holm=c.p_holm, verdict=c.verdict)
+        entry["status"] = "no paper value" if "paper" not in entry else words.get(c.verdict, c.verdict)
     return out

@@ -90,9 +90,15 @@ def regression_table(compare: dict) -> tuple[list, list]:
 
 def effects_table(compare: dict) -> tuple[list, list]:
     """Header and rows: each configured effect, ours beside the paper's."""
-    head = ["better", "worse", "metric", "ours (difference)", "paper (difference)", "verdict"]
-    rows = [[e["better"], e["worse"], e["metric"], _fmt(e.get("ours")), _fmt(e.get("paper")),
-             e["status"]] for e in compare.get("effects", [])]
+    head = ["better", "worse", "metric", "ours (difference) [95 % CI]", "p (Holm)", "paper (difference)",
+            "verdict"]
+    rows = []
+    for e in compare.get("effects", []):
+        ours = _fmt(e.get("ours"))
+        if e.get("lo") is not None and e["lo"] == e["lo"]:  # not nan
+            ours += f" [{e['lo']:+.2f}, {e['hi']:+.2f}]"
+        rows.append([e["better"], e["worse"], e["metric"], ours, stats.fmt_p(e.get("p_holm", float("nan"))),
+                     _fmt(e.get("paper")), e["status"]])
     return head, rows
 
 
@@ -211,8 +217,10 @@ def write_report(tracker, spec, run_id: str, stages: list[str], compare: dict | 
         note = format_card(scorecard).rsplit("\n\n", 1)[1]
         sections.append(("Reproduction scorecard", note, scorecard_table(scorecard), 6))
     sections.append(("Results tonight, beside the paper",
-                     "n = seeds x chains; brackets: 95 % intervals (hierarchical bootstrap over seeds, "
-                     "then chains; for a rate at least Wilson's interval over all chains).",
+                     "n = seeds x chains; brackets: 95 % intervals, a t interval on the seed means "
+                     "(k - 1 df for k seeds: the training seed is the unit of replication); with one "
+                     "seed, that trained policy's chains' interval; a rate's at least Wilson's over "
+                     "all chains.",
                      results_table(tracker, spec, run_id, stages, metrics, units, counts), None))
     n_reg = 0
     if compare:
@@ -223,7 +231,11 @@ def write_report(tracker, spec, run_id: str, stages: list[str], compare: dict | 
                 f"{compare['min_band']}).")
         sections.append(("Regressions against earlier nights", note, (head, rows), 6))
         if compare.get("effects"):
-            sections.append(("Effects: ours vs the paper", "", effects_table(compare), 5))
+            sections.append(("Effects: ours vs the paper",
+                             "Ours: Welch's t on the two stages' seed means, Holm over the effects "
+                             "(platform.stats.verdicts); agrees / disagrees at Holm p < 0.05 on the "
+                             "paper's side / the other, else within noise; one seed in a stage: no "
+                             "verdict about settings.", effects_table(compare), 6))
     plots = []
     curve = out_dir / "training_curves.png"
     if plot_training_curves(tracker, spec, run_id, stages, curve):

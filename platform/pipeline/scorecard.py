@@ -2,12 +2,13 @@
 
 For every claim a pipeline lists (`{claim, treatment: <stage>, control: <stage>}`), the two
 stages' per-chain outcomes (all seeds) are compared with platform/stats.py: the difference
-"treatment minus control" of the claim's metric with its 95 % interval. The verdict reads
-the interval: "reproduced" when it excludes 0 on the paper's side, "contradicted" when it
-excludes 0 on the other side, "not detected" when it includes 0 (with the difference this
-design would detect with 80 % power). Holm-adjusted p-values over the card are shown too.
-The claims and the paper's numbers are data (platform/paper_claims.yaml,
-platform/paper_results.yaml); nothing here is tuned to a verdict.
+"treatment minus control" of the claim's metric, Welch's t on the seed means with its 95 %
+interval, and the one verdict rule (`stats.verdicts`, Holm over the card) in the claim's
+direction: "reproduced" when it reads better on the paper's side, "contradicted" when on the
+other, "not detected" otherwise (with the difference this design would detect with 80 %
+power); with one seed in an arm, no verdict about settings. The claims and the paper's
+numbers are data (platform/paper_claims.yaml, platform/paper_results.yaml); nothing here is
+tuned to a verdict.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from platform.pipeline.compare import load_paper_tables, paper_column, paper_row
 
 CLAIMS_FILE = Path(__file__).resolve().parent.parent / "paper_claims.yaml"
 DIRECTIONS = ("higher", "lower")
+CARD_WORDS = {"better": "reproduced", "worse": "contradicted", stats.NO_DIFFERENCE: "not detected"}
 
 
 def load_claims(path: Path = CLAIMS_FILE) -> dict[str, dict]:
@@ -61,22 +63,21 @@ def score(entries: list[dict], units: dict[str, list[dict]], claims: dict | None
             if stage not in units:
                 raise ConfigError(f"scorecard: claim {name!r}: stage {stage!r} has no results")
             arms[arm] = [u.get(metric, []) for u in units[stage]]
-        c = stats.compare(arms["treatment"], arms["control"])
-        sign = 1.0 if claim["direction"] == "higher" else -1.0
-        if c.lo > 0 or c.hi < 0:
-            verdict = "reproduced" if c.diff * sign > 0 else "contradicted"
-        else:
-            verdict = "not detected"
         rows.append({
             "claim": name, "text": claim["claim"], "metric": metric, "direction": claim["direction"],
             "treatment": entry["treatment"], "control": entry["control"],
             "treatment_estimate": stats.estimate(arms["treatment"], rate=metric != "eval/avg_len").as_dict(),
             "control_estimate": stats.estimate(arms["control"], rate=metric != "eval/avg_len").as_dict(),
-            "comparison": c.as_dict(), "detectable": stats.detectable_difference(c.se),
-            "paper_difference": paper_difference(claim, tables), "verdict": verdict,
+            "comparison": stats.compare(arms["treatment"], arms["control"]),
+            "paper_difference": paper_difference(claim, tables),
         })
-    for row, p in zip(rows, stats.holm([r["comparison"]["p"] for r in rows]), strict=True):
-        row["p_holm"] = p
+    # the claim's direction is the mode: "better" in it reproduces the paper
+    judged = stats.verdicts({i: r["comparison"] for i, r in enumerate(rows)},
+                            {i: "max" if r["direction"] == "higher" else "min" for i, r in enumerate(rows)})
+    for i, row in enumerate(rows):
+        c = judged[i]
+        row.update(comparison=c.as_dict(), p_holm=c.p_holm, detectable=c.detectable,
+                   verdict=CARD_WORDS.get(c.verdict, c.verdict))
     return {"rows": rows}
 
 
@@ -97,13 +98,15 @@ def format_card(card: dict) -> str:
             f"{r['treatment']} vs {r['control']}", paper, stats.fmt_diff(c, 2), n,
             stats.fmt_p(c.p_holm), verdict]) + " |")
     return "\n".join(lines) + "\n\n" + (
-        "Ours Δ: treatment minus control over all seeds and chains, 95 % hierarchical bootstrap "
-        "interval (seeds, then chains, paired by chain). Verdict from the interval: reproduced "
-        "(excludes 0 on the paper's side), contradicted (excludes 0 on the other), not detected "
-        "(includes 0; the detectable difference is the one found with 80 % power at alpha 0.05). "
-        "n: chains (seeds x chains) per arm. p: paired permutation test within seeds, "
-        "Holm-adjusted over the card. The paper's numbers are CALVIN ABCD->D at full scale; ours "
-        "are the play table at smoke scale, so only directions are compared.")
+        "Ours Δ: treatment minus control of the seed means, 95 % interval of Welch's t on the "
+        "seed means (its df in brackets; the training seed is the unit of replication, so "
+        "between-seed and chain-level noise are both in it). p: the same test, Holm-adjusted over "
+        "the card. Verdict at Holm p < 0.05: reproduced (on the paper's side), contradicted (on "
+        "the other), not detected (the detectable difference is the one found with 80 % power "
+        "at Holm's strictest threshold); with one seed in an arm, the two trained policies are "
+        "compared, not the settings, and no verdict is given. n: chains (seeds x chains) per "
+        "arm. The paper's numbers are CALVIN ABCD->D at full scale; ours are the play table at "
+        "smoke scale, so only directions are compared.")
 
 
 def card_markdown(card: dict, title: str, when: str, code: str) -> str:

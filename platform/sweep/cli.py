@@ -4,7 +4,8 @@ A sweep file is plain data: a base config, the metric, a search (`grid` over eve
 value x seeds, or `optuna` over ranges) and the params. Trials run through Ray Tune; each one
 trains, evaluates and becomes an MLflow child run of the sweep's parent run. At the end the
 sweep prints and logs a table (each setting's mean with its 95 % interval, its difference from
-the reference setting, Holm-corrected p and a verdict) and a bar plot, and registers the best
+the reference setting, Holm-corrected p and a verdict; with `sequential: {round_chains,
+max_chains}`, the chains each setting ran and why it stopped) and a bar plot, and registers the best
 trial as model `sweep-<name>@champion`. Re-running the same command resumes
 (platform/sweep/driver.py); a sweep that did not finish exits 1.
 """
@@ -72,6 +73,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.dry_run:
         print(f"sweep {spec.name}: base {base_path}, metric {spec.metric.name} ({spec.metric.mode}), "
               f"search {spec.search.algorithm}")
+        if spec.sequential.enabled:
+            print(f"sequential: each trial evaluates {spec.sequential.round_chains} chains, then the "
+                  f"open settings {spec.sequential.round_chains} more per seed per round, up to "
+                  f"{spec.sequential.max_chains}")
         if plans:
             _print_plans(plans, sweep_dir, base_cfg.model)
             for key, table in variant_settings(spec).items():

@@ -3,6 +3,11 @@
 Re-running the same command resumes: finished trials are read back from their `result.json`,
 an interrupted trial continues from its last checkpoint, and the same MLflow parent run is
 reused. A trial that crashes is retried (`max_failures`).
+
+With sequential evaluation (the sweep file's `sequential`), each trial evaluates the first
+round of chains; after Tune's phase the driver evaluates the next rounds of the settings that
+`platform.eval.sequential.plan` keeps open, from each trial's checkpoint, storing every round as
+`trials/<key>/rounds/<first>-<last>.json` (a rerun reuses them).
 """
 
 from __future__ import annotations
@@ -12,10 +17,12 @@ import hashlib
 import json
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from platform import benchmarks
 from platform.config import ExperimentConfig, Layer, dump_yaml, flatten, from_yaml, to_dict
+from platform.eval import sequential as seq
 from platform.files import atomic_write_text
 from platform.paths import resolve_path
 from platform.sweep.callback import trial_tracker
@@ -30,11 +37,13 @@ from platform.sweep.results import (
     table_columns,
 )
 from platform.sweep.search import grid_space, optuna_searcher, optuna_space, plain
-from platform.sweep.spec import SweepSpec
+from platform.sweep.spec import SequentialSpec, SweepSpec, setting_label
 from platform.sweep.trials import (
     RUN_ID_FILE,
+    ResultError,
     SweepContext,
     TrialPlan,
+    load_result_file,
     max_concurrent,
     read_plan,
     read_result,
@@ -140,10 +149,21 @@ def _run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir
                                          if k.startswith("eval/") and isinstance(v, int | float)},
                              "units": result.get("units", {})})
         names = benchmarks.metrics(base_cfg)
+        sequential = None
+        if spec.sequential.enabled and rows:
+            sequential = {"round_chains": spec.sequential.round_chains,
+                          "max_chains": spec.sequential.max_chains}
+            seq_plan = run_rounds(rows, list(spec.params), spec.metric.name, spec.metric.mode,
+                                  reference_setting(spec, base_cfg), spec.sequential, sweep_dir,
+                                  functools.partial(evaluate_round, sweep_dir))
+            chains_run, saving = log_sequential(tracker, parent_id, sweep_dir, rows, list(spec.params),
+                                                spec.metric.name, seq_plan, spec.sequential.max_chains)
+            print(f"[sweep] sequential: {chains_run} of {len(rows) * spec.sequential.max_chains} chains "
+                  f"run (saving {100 * saving:.0f} % against every seed to max_chains)", flush=True)
         shown = list(dict.fromkeys([spec.metric.name, *names.table]))
         tasks = sorted({m for r in rows for m in r["units"] if names.per_task and m.startswith(names.per_task)})
         table = build_table(rows, list(spec.params), shown + tasks, spec.metric.name, spec.metric.mode,
-                            reference_setting(spec, base_cfg), names.counts)
+                            reference_setting(spec, base_cfg), names.counts, sequential=sequential)
         text = format_table(table, shown)
         task_text = format_table(table, tasks, comparisons=False) if tasks else ""
         out = sweep_dir / "results.md"
@@ -161,10 +181,8 @@ def _run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir
         tracker.log_metrics(parent_id, {"sweep/wall_s": time.time() - t0, "sweep/trials_ok": done})
         view = share_study_view(tracker, f"sweep-{spec.name}", parent_id, "sweep.setting")
         tracker.set_tags(parent_id, {**summary_tags(table), **({"sweep.view": view} if view else {})})
-        register_sweep_champion(tracker, spec, sweep_dir, parent_id, table, rows)
         n_expected = len(plans) if spec.search.algorithm == "grid" else spec.search.num_samples
-        status = "FINISHED" if done == n_expected else "FAILED"
-        tracker.end_run(parent_id, status)
+        end_sweep_run(tracker, spec, sweep_dir, parent_id, table, rows, done, n_expected)
     except BaseException:
         tracker.end_run(parent_id, "KILLED")
         raise
@@ -175,6 +193,167 @@ def _run_sweep(spec: SweepSpec, base_layers: list[Layer], source: str, sweep_dir
           f"{tracker.uri}  (parent run {parent_id}; the trials grouped by setting: <ui>/{view or ''})")
     return {"rows": rows, "table": table, "text": text, "parent_run_id": parent_id,
             "wall_s": time.time() - t0, "trials_ok": done, "trials_expected": n_expected}
+
+
+def round_path(sweep_dir: Path, key: str, first: int, end: int) -> Path:
+    """Where a trial's round of chains [first, end) is stored: `rounds/<first>-<end - 1>.json`."""
+    return Path(sweep_dir) / "trials" / key / "rounds" / f"{first}-{end - 1}.json"
+
+
+def merge_units(units: dict[str, list[float]], later: dict[str, list[float]]) -> dict[str, list[float]]:
+    """A trial's units followed by those of its next chains (per metric, in chain order)."""
+    out = {m: list(v) for m, v in units.items()}
+    for m, v in later.items():
+        out.setdefault(m, []).extend(v)
+    return out
+
+
+def stored_rounds(sweep_dir: Path, key: str) -> dict[int, dict]:
+    """The rounds stored for a trial by their first chain (a resumed sweep evaluates none of
+    them again); one that cannot be read is left out, with a warning, and evaluated again."""
+    folder = Path(sweep_dir) / "trials" / key / "rounds"
+    stored = {}
+    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        try:
+            data = load_result_file(path)
+            stored[int(data["first"])] = data
+        except (ResultError, KeyError, TypeError, ValueError) as err:
+            print(f"[sweep] warning: {path}: not a readable round ({err}); evaluating it again",
+                  flush=True)
+    return stored
+
+
+def continue_units(units: dict[str, list[float]], stored: dict[int, dict], rounds: list[dict],
+                   primary: str) -> dict[str, list[float]]:
+    """`units` followed by the stored rounds that continue them, one after the other (each
+    moved from `stored` to `rounds`); a round of another size stays where it is, unused."""
+    while len(units.get(primary, [])) in stored:
+        rounds.append(stored.pop(len(units.get(primary, []))))
+        units = merge_units(units, rounds[-1]["units"])
+    return units
+
+
+def evaluate_round(sweep_dir: Path, key: str, first: int, end: int) -> dict:
+    """Evaluate chains [first, end) of a finished trial's checkpoint with the trial's planned
+    config; {"first", "end", "units", "metrics", "details"}."""
+    import dataclasses
+
+    from platform.evaluate import evaluate_checkpoint
+
+    result = read_result(sweep_dir, key)
+    ckpt = result.get("checkpoint") or result.get("shared_checkpoint")
+    if not ckpt or not Path(ckpt).is_dir():
+        raise ValueError(f"{Path(sweep_dir) / 'trials' / key / 'result.json'}: names no checkpoint "
+                         f"directory ({ckpt!r}) to evaluate chains {first}-{end - 1} of")
+    cfg = from_yaml(read_plan(sweep_dir, key).config_yaml, f"plans/{key}.yaml")
+    cfg = dataclasses.replace(cfg, eval=dataclasses.replace(
+        cfg.eval, first_chain=first, num_chains=end - first, record_chains=0))
+    print(f"[sweep] {key}: evaluating chains {first}-{end - 1}", flush=True)
+    metrics = evaluate_checkpoint(ckpt, cfg)
+    details = metrics.pop("details")
+    return {"first": first, "end": end, "units": benchmarks.units(cfg, details),
+            "metrics": {k: v for k, v in metrics.items() if isinstance(v, int | float)}, "details": details}
+
+
+def run_rounds(rows: list[dict], param_keys: list[str], primary: str, mode: str, reference: dict,
+               sequential: SequentialSpec, sweep_dir: Path,
+               evaluate: Callable[[str, int, int], dict]) -> seq.Plan:
+    """Sequential evaluation after Tune's phase: merge each row's stored rounds into its units,
+    then until `platform.eval.sequential.plan` stops every setting, evaluate the next chains of
+    every seed of the settings that go on (`evaluate(key, first, end)`), storing each round
+    atomically before using it. Updates `rows` in place; returns the final Plan."""
+    by_label: dict[str, list[dict]] = {}
+    first: dict[str, tuple[dict, list[dict]]] = {}  # key -> (the trial's own units, its rounds)
+    stored: dict[str, dict[int, dict]] = {}
+    for row in rows:
+        label = setting_label({k: row["params"].get(k) for k in param_keys}, param_keys)
+        by_label.setdefault(label, []).append(row)
+        stored[row["key"]] = stored_rounds(sweep_dir, row["key"])
+        first[row["key"]] = (row["units"], [])
+        row["units"] = continue_units(row["units"], stored[row["key"]], first[row["key"]][1], primary)
+    wanted = setting_label({k: reference.get(k) for k in param_keys}, param_keys) if reference else None
+    ref_label = wanted if wanted in by_label else next(iter(by_label))
+    while True:
+        outcomes = {label: [r["units"].get(primary, []) for r in rs] for label, rs in by_label.items()}
+        plan = seq.plan(outcomes, ref_label, mode, sequential.round_chains, sequential.max_chains)
+        if plan.next_chains is None:
+            break
+        ran = 0
+        for label in plan.go_on():
+            for row in by_label[label]:
+                n = len(row["units"].get(primary, []))
+                if n >= plan.next_chains:
+                    continue
+                done = evaluate(row["key"], n, plan.next_chains)
+                atomic_write_text(round_path(sweep_dir, row["key"], n, plan.next_chains),
+                                  json.dumps(done, indent=1))
+                first[row["key"]][1].append(done)
+                row["units"] = continue_units(merge_units(row["units"], done["units"]),
+                                              stored[row["key"]], first[row["key"]][1], primary)
+                ran += 1
+        if not ran:  # cannot happen with a consistent plan; never loop forever on one
+            print(f"[sweep] sequential: nothing to evaluate for the look at {plan.next_chains} "
+                  "chains; stopping here", flush=True)
+            break
+    # a seed with more chains stored than its setting's stopping point (rounds of an earlier
+    # run with fewer seeds) counts up to that point only: the table is what the plan judged
+    for label, rs in by_label.items():
+        state = plan.settings[label]
+        for row in rs if not state.go_on else []:
+            units, rounds = first[row["key"]]
+            for done in rounds:
+                if int(done["end"]) <= state.chains:
+                    units = merge_units(units, done["units"])
+            row["units"] = units
+    return plan
+
+
+def merged_metrics(units: dict[str, list[float]], primary: str) -> dict[str, float]:
+    """A trial's metrics recomputed from its merged units: each metric is the mean over its
+    units (avg_len over chains, sr_i over chains, a task's rate over its attempts)."""
+    out: dict[str, float] = {m: sum(v) / len(v) for m, v in units.items() if v}
+    for m, v in units.items():
+        if m.startswith("eval/task/"):
+            out[m.replace("eval/task/", "eval/task_n/")] = len(v)
+    out["eval/num_chains"] = len(units.get(primary, []))
+    return out
+
+
+def log_sequential(tracker: Tracker, parent_id: str, sweep_dir: Path, rows: list[dict],
+                   param_keys: list[str], primary: str, plan: seq.Plan, max_chains: int) -> tuple[int, float]:
+    """After the rounds: each row's metrics from its merged units, logged again on its child
+    run with tag `sweep.stopped`; `sweep/chains_run` and `sweep/chain_saving` (against every
+    seed to max_chains) on the parent. Returns (chains run, saving)."""
+    for row in rows:
+        label = setting_label({k: row["params"].get(k) for k in param_keys}, param_keys)
+        metrics = merged_metrics(row["units"], primary)
+        row["metrics"] = {**row["metrics"], **metrics}
+        id_file = Path(sweep_dir) / "trials" / row["key"] / RUN_ID_FILE
+        if id_file.is_file():
+            run_id = id_file.read_text().strip()
+            step = from_yaml(read_plan(sweep_dir, row["key"]).config_yaml).train.max_steps
+            tracker.log_metrics(run_id, metrics, step=step)
+            tracker.set_tags(run_id, {"sweep.stopped": plan.settings[label].reason})
+    chains_run = sum(len(r["units"].get(primary, [])) for r in rows)
+    saving = 1.0 - chains_run / (len(rows) * max_chains) if rows else 0.0
+    tracker.log_metrics(parent_id, {"sweep/chains_run": chains_run, "sweep/chain_saving": saving})
+    return chains_run, saving
+
+
+def end_sweep_run(tracker: Tracker, spec: SweepSpec, sweep_dir: Path, parent_id: str, table: dict,
+                  rows: list[dict], done: int, expected: int) -> str:
+    """End the parent run FINISHED when every expected trial finished (and only then register
+    the champion: a partial table must not move `@champion`), else FAILED; returns the status."""
+    if done == expected:
+        register_sweep_champion(tracker, spec, sweep_dir, parent_id, table, rows)
+        status = "FINISHED"
+    else:
+        print(f"[sweep] {done} of {expected} trials finished: no champion registered "
+              f"(model sweep-{spec.name} keeps its @champion); rerun the same command to resume",
+              flush=True)
+        status = "FAILED"
+    tracker.end_run(parent_id, status)
+    return status
 
 
 def champion_row(table: dict, rows: list[dict]) -> dict | None:

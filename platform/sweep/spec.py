@@ -50,6 +50,24 @@ class SearchSpec:
 
 
 @dataclass
+class SequentialSpec:
+    """Sequential evaluation (platform/eval/sequential.py): each trial first evaluates
+    `round_chains` chains, then the settings whose comparisons are still open evaluate the
+    next `round_chains`, up to `max_chains` per seed. Off: every trial evaluates eval.num_chains."""
+
+    enabled: bool = False
+    round_chains: int = 10
+    max_chains: int = 50
+
+    def __post_init__(self) -> None:
+        if self.round_chains < 1:
+            raise ValueError(f"sequential.round_chains must be >= 1, got {self.round_chains}")
+        if self.max_chains < self.round_chains:
+            raise ValueError(f"sequential.max_chains ({self.max_chains}) must be >= "
+                             f"sequential.round_chains ({self.round_chains})")
+
+
+@dataclass
 class SweepSpec:
     """A parsed sweep file."""
 
@@ -65,6 +83,7 @@ class SweepSpec:
     # variants param); empty: the setting whose values the base config has (the paper's
     # choice, e.g. mask 0.75), else the first listed
     reference: dict[str, Any] = field(default_factory=dict)
+    sequential: SequentialSpec = field(default_factory=SequentialSpec)  # absent or false: off
 
 
 def load_sweep(path: str | Path) -> SweepSpec:
@@ -77,13 +96,32 @@ def load_sweep(path: str | Path) -> SweepSpec:
     data = {**data, "params": data.get("params") or {}}
     if not isinstance(data["params"], dict):
         raise ConfigError(f"{source}: key 'params' expects a mapping of dotted config keys")
+    data = {**data, "sequential": _sequential_section(data.get("sequential"), source)}
     spec = merge(SweepSpec(name="", base=""), data, source)
+    if spec.sequential.enabled and spec.search.algorithm != "grid":
+        raise ConfigError(f"{source}: sequential evaluation needs search.algorithm grid (an optuna "
+                          f"trial's objective is its first evaluation), got {spec.search.algorithm!r}")
     _check_params(spec, source)
     unknown = [k for k in spec.reference if k not in spec.params]
     if unknown:
         raise ConfigError(f"{source}: reference key {unknown[0]!r} is not a swept param "
                           f"(params: {', '.join(spec.params)})")
     return spec
+
+
+def _sequential_section(value: Any, source: str) -> dict:
+    """The `sequential` key as SequentialSpec's fields: absent, null or false is off; a
+    mapping of round_chains and max_chains is on."""
+    if value is None or value is False:
+        return {"enabled": False}
+    if not isinstance(value, dict) or "enabled" in value:
+        raise ConfigError(f"{source}: key 'sequential' expects false or a mapping "
+                          f"{{round_chains: N, max_chains: M}}, got {value!r}")
+    missing = [k for k in ("round_chains", "max_chains") if k not in value]
+    if missing:
+        raise ConfigError(f"{source}: sequential.{missing[0]} is missing "
+                          "(sequential: {round_chains: N, max_chains: M})")
+    return {**value, "enabled": True}
 
 
 def _check_params(spec: SweepSpec, source: str) -> None:

@@ -91,9 +91,20 @@ def shared_train_dir(sweep_dir: str | Path, params: dict[str, Any], model_cfg: A
 def plan_trial(spec: SweepSpec, base_layers: list[Layer], source: str, params: dict[str, Any],
                seed: int, key: str | None = None) -> TrialPlan:
     """Resolve one trial, once: its config (with the CPUs the trial reserves as torch threads
-    when the base leaves threads at 0) and, for sampling-only params, the shared training's."""
+    when the base leaves threads at 0) and, for sampling-only params, the shared training's;
+    with sequential evaluation it evaluates the first `round_chains` chains (with one seed,
+    the whole `max_chains`)."""
     variants = variant_settings(spec)
+    if spec.sequential.enabled:  # a trial evaluates the first round; the driver the rest
+        # one seed per setting: every comparison runs to the cap ("cap: 1 seed"), so the trials
+        # evaluate all of it themselves, side by side, instead of the driver's rounds in turn
+        one_seed = len(spec.search.seeds) < 2
+        key, chains = (("sequential.max_chains", spec.sequential.max_chains) if one_seed
+                       else ("sequential.round_chains", spec.sequential.round_chains))
+        base_layers = [*base_layers, (f"{source}: {key}", nest("eval.num_chains", chains))]
     cfg = trial_config(base_layers, params, seed, source, variants)
+    if spec.sequential.enabled:
+        check_sequential(cfg, source)
     if cfg.train.num_threads == 0:  # use the CPUs this trial (or each worker) reserved, at least one
         threads = max(1, int(trial_demand(cfg, spec.cpu_per_trial)["CPU"] / cfg.train.num_workers))
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_threads=threads))
@@ -106,6 +117,27 @@ def plan_trial(spec: SweepSpec, base_layers: list[Layer], source: str, params: d
         name = shared_train_dir("", params, cfg.model, seed).name
         plan = dataclasses.replace(plan, train_key=name, train_yaml=dump_yaml(train_cfg))
     return plan
+
+
+# the protocols whose chain i is the same whatever the number of chains (eval.first_chain
+# continues a run): CALVIN chains of the play table's generator (platform/eval/chains.py)
+CHAIN_RANGE_PROTOCOLS = {"playtable": "playtable", "calvin_env": "official"}  # -> their auto sequences
+
+
+def check_sequential(cfg: ExperimentConfig, source: str) -> None:
+    """A ConfigError naming the sweep file unless later rounds can continue `cfg`'s chains:
+    LIBERO's episodes take no chain range, and CALVIN's official list depends on its length."""
+    from platform.config import ConfigError
+
+    bench = benchmarks.eval_benchmark(cfg).name
+    if bench not in CHAIN_RANGE_PROTOCOLS:
+        raise ConfigError(f"{source}: sequential evaluation continues CALVIN chains in rounds; "
+                          f"benchmark {bench!r} evaluates no chain range (set sequential: false)")
+    mode = CHAIN_RANGE_PROTOCOLS[bench] if cfg.eval.sequences == "auto" else cfg.eval.sequences
+    if mode != "playtable":
+        raise ConfigError(f"{source}: sequential evaluation needs eval.sequences playtable (chain i "
+                          f"the same in every round); {bench} evaluates {mode!r} ones, whose list "
+                          "changes with its length (set sequential: false)")
 
 
 # A data-parallel trial's own process only waits for its Ray Train gang, then evaluates: it
@@ -166,11 +198,42 @@ def plan_trials(spec: SweepSpec, base_layers: list[Layer], source: str) -> list[
     return []
 
 
+class ResultError(ValueError):
+    """A trial's `result.json` that cannot be read (the message names the file)."""
+
+
+def load_result_file(path: Path) -> dict:
+    """A `result.json` as a dict; ResultError naming the file when it is not one (truncated)."""
+    try:
+        result = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ResultError(f"{path}: not a readable trial result ({type(err).__name__}: {err}); "
+                          "expected the JSON object a finished trial writes (truncated copy?)") from err
+    if not isinstance(result, dict):
+        raise ResultError(f"{path}: a trial result is a JSON object, not {type(result).__name__}")
+    return result
+
+
+def finished_result(run_dir: Path) -> dict | None:
+    """The result of a planned run that finished, or None when it has to run (again): no
+    `result.json`, or one that cannot be read (a warning names it; the run then resumes from
+    its checkpoint and writes a new one)."""
+    path = Path(run_dir) / "result.json"
+    if not path.is_file():
+        return None
+    try:
+        return load_result_file(path)
+    except ResultError as err:
+        print(f"[sweep] warning: {err}; running this trial again (it resumes from its last "
+              "checkpoint) to write a new one", flush=True)
+        return None
+
+
 def read_result(sweep_dir: str | Path, key: str) -> dict:
-    """A planned run's `result.json`; units a sweep of an earlier version did not store are
-    recovered from the run's `eval.json` details."""
+    """A planned run's `result.json` (ResultError naming it when unreadable); units a sweep of
+    an earlier version did not store are recovered from the run's `eval.json` details."""
     run_dir = Path(sweep_dir) / "trials" / key
-    result = json.loads((run_dir / "result.json").read_text())
+    result = load_result_file(run_dir / "result.json")
     if "units" not in result and (run_dir / "eval.json").is_file():
         plan = read_plan(sweep_dir, key)
         details = json.loads((run_dir / "eval.json").read_text()).get("details", [])
@@ -234,9 +297,10 @@ def _run_planned(plan: TrialPlan, sweep_dir: Path, run_dir: Path, on_metrics) ->
     from platform.train import run_experiment
 
     done_file = run_dir / "result.json"
-    if done_file.is_file():
+    finished = finished_result(run_dir)
+    if finished is not None:
         print(f"[sweep] {run_dir.name}: already finished, reusing its result", flush=True)
-        return json.loads(done_file.read_text())
+        return finished
     cfg = from_yaml(plan.config_yaml, f"{run_dir}/config.yaml")
     if plan.train_yaml:
         return run_eval_time_trial(cfg, from_yaml(plan.train_yaml, f"train/{plan.train_key}/config.yaml"),

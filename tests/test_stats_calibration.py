@@ -23,7 +23,9 @@ def _bound(reps: int) -> float:
 
 @pytest.mark.parametrize("seeds", [2, 3, 5])
 def test_identical_settings_read_better_or_worse_at_most_alpha_of_the_time(seeds):
-    reps, rng = 2000, np.random.default_rng(25 + seeds)
+    # 6,000 pairs: the rate within +-0.006 (2 Monte-Carlo SE); at 2,000 one stream of the
+    # measured spreads read 0.067 at 3 seeds where 8,000 pairs of another read 0.047
+    reps, rng = 6000, np.random.default_rng(25 + seeds)
     a, b = simulate(rng, reps, seeds, 50, SPREAD), simulate(rng, reps, seeds, 50, SPREAD)
     verdicts = [stats.compare_all({"a": list(a[r]), "b": list(b[r])}, "b")["a"].verdict for r in range(reps)]
     rate = np.mean([rejects(v) for v in verdicts])

@@ -102,7 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n\n".join(format_aa(r, metrics) for r in results)
     print(text)
     if args.publish:
-        publish(args.publish, f"A/A check of sweep `{path.parent.name}`", text, command_line(), None)
+        md = path.parent / "results.md"  # its first line names the sweep ("# <name>")
+        name = md.read_text().splitlines()[0].lstrip("# ").strip() if md.is_file() else path.parent.name
+        publish(args.publish, f"A/A check of sweep `{name}`", text, command_line(), None)
     return 0
 
 

@@ -56,13 +56,11 @@ class Spread:
     effects: tuple[float, ...] = (0.3, 0.5, 1.0)  # differences a table says the seeds needed for
 
 
-# The play table's measured spreads of avg_len (chains of 5 instructions), the one place they
-# live: `python -m platform.sweep sweeps/aa_seeds.yaml` (the smoke preset at MGF mask 0.75,
-# seeds 0-3, 50 chains each; AVX-512 box, 2026-12-25): seed means 1.12 / 1.36 / 2.08 / 2.10,
-# so the SD of seed means is 0.50 (eq. 0: tau^2 + sigma^2 / 50), the pooled chain SD sigma
-# 1.53 and tau = sqrt(0.50^2 - 1.53^2 / 50) = 0.45. The AVX2 box's A/A pairs (seed 0 vs 1 at
-# three settings: 1.32/0.68, 1.54/2.26, 1.30/1.28) give a seed-mean SD of 0.39, within these
-# four seeds' sampling error (a 95 % interval for an SD from 4 seeds spans x0.57 to x3.7).
+# The play table's measured spreads of avg_len (5-instruction chains), the one place they live:
+# `python -m platform.sweep sweeps/aa_seeds.yaml` (smoke preset, mask 0.75, seeds 0-3, 50 chains):
+# seed means 1.12/1.36/2.08/2.10, SD 0.50 (eq. 0), chain SD sigma 1.53, tau = sqrt(0.50^2 -
+# 1.53^2/50) = 0.45. The AVX2 box's A/A pairs (1.32/0.68, 1.54/2.26, 1.30/1.28) give a seed-mean
+# SD of 0.39, inside four seeds' sampling error (an SD's 95 % interval from 4 seeds: x0.57-x3.7).
 SPREADS: dict[str, Spread] = {
     "eval/avg_len": Spread(mean=1.67, tau=0.45, sigma=1.53, chains=50, horizon=5,
                            source="play table, smoke preset, MGF mask 0.75, seeds 0-3 (sweeps/aa_seeds.yaml)"),

@@ -2,10 +2,19 @@
 
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
 
+# torch.compile's kernel cache (default /tmp/torchinductor_<user>) is not keyed by the CPU
+# dispatch that ATEN_CPU_CAPABILITY / ONEDNN_MAX_CPU_ISA / MKL_ENABLE_INSTRUCTIONS force: kernels
+# cached by a run forced down to AVX2 aborted the interpreter when a run at the CPU's own
+# AVX-512 loaded them (tests/test_fast_path.py, compiled networks). One cache per dispatch.
+_DISPATCH = "-".join(os.environ.get(k, "native") for k in
+                     ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS"))
+os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR",
+                      os.path.join(tempfile.gettempdir(), f"torchinductor_mdt_tests_{_DISPATCH}"))
 os.environ.setdefault("MLFLOW_ENABLE_ASYNC_LOGGING", "false")
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 os.environ.setdefault("TUNE_DISABLE_STRICT_METRIC_CHECKING", "1")

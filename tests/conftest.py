@@ -19,18 +19,20 @@ os.environ.setdefault("MLFLOW_ENABLE_ASYNC_LOGGING", "false")
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 os.environ.setdefault("TUNE_DISABLE_STRICT_METRIC_CHECKING", "1")
 
-SERIAL_GROUP = "end_to_end"
+RAY_GROUP, END_TO_END_GROUP = "ray_session", "end_to_end"
 
 
 def pytest_collection_modifyitems(config, items) -> None:
-    """The suite runs on two pytest-xdist workers (`-n 2 --dist loadgroup`, pyproject.toml);
-    every slow test and every test on the session's Ray cluster goes to one of them, one after
-    the other, as in a one-process run: Ray clusters, MLflow servers, Ray Train gangs and the
-    subprocesses of the end-to-end tests never run beside each other's, while the other worker
-    takes the unit tests (models, data, stats) that use neither. `-n 0` runs all in one process."""
+    """The suite runs on two pytest-xdist workers (`-n 2 --dist loadgroup`, pyproject.toml). The
+    tests on the session's Ray cluster (`ray_local`) run on one worker, one after the other, as
+    in a one-process run, and the other slow tests (subprocess trainings, MLflow servers,
+    simulators) likewise on one worker; the two groups and the unit tests (models, data, stats)
+    share the two workers. `-n 0` runs all in one process."""
     for item in items:
-        if item.get_closest_marker("slow") or "ray_local" in getattr(item, "fixturenames", ()):
-            item.add_marker(pytest.mark.xdist_group(SERIAL_GROUP))
+        if "ray_local" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group(RAY_GROUP))
+        elif item.get_closest_marker("slow"):
+            item.add_marker(pytest.mark.xdist_group(END_TO_END_GROUP))
 
 
 @pytest.fixture(scope="module")

@@ -52,7 +52,7 @@ def _spec_file(tmp_path, **extra) -> str:
 def test_a_sequential_section_makes_each_trial_evaluate_the_first_round(tmp_path):
     from platform.config import config_layers, from_yaml
     from platform.sweep.spec import load_sweep
-    from platform.sweep.trials import plan_trials
+    from platform.sweep.trials import plan_trials, trial_key
 
     path = _spec_file(tmp_path, sequential={"round_chains": 10, "max_chains": 30},
                       search={"algorithm": "grid", "seeds": [0, 1]})
@@ -62,7 +62,9 @@ def test_a_sequential_section_makes_each_trial_evaluate_the_first_round(tmp_path
     assert {from_yaml(p.config_yaml).eval.num_chains for p in plans} == {10}
     # one seed: no comparison can stop before the cap, so each trial evaluates all of it
     one = load_sweep(_spec_file(tmp_path, sequential={"round_chains": 10, "max_chains": 30}))
-    assert {from_yaml(p.config_yaml).eval.num_chains for p in plan_trials(one, config_layers(one.base), path)} == {30}
+    one_plans = plan_trials(one, config_layers(one.base), path)
+    assert {from_yaml(p.config_yaml).eval.num_chains for p in one_plans} == {30}
+    assert {p.key for p in one_plans} == {trial_key(p.params, p.seed) for p in plans if p.seed == 0}
     off = load_sweep(_spec_file(tmp_path, sequential=False))
     assert not off.sequential.enabled
     assert {from_yaml(p.config_yaml).eval.num_chains for p in plan_trials(off, config_layers(off.base), path)} == {50}

@@ -99,9 +99,9 @@ def plan_trial(spec: SweepSpec, base_layers: list[Layer], source: str, params: d
         # one seed per setting: every comparison runs to the cap ("cap: 1 seed"), so the trials
         # evaluate all of it themselves, side by side, instead of the driver's rounds in turn
         one_seed = len(spec.search.seeds) < 2
-        key, chains = (("sequential.max_chains", spec.sequential.max_chains) if one_seed
-                       else ("sequential.round_chains", spec.sequential.round_chains))
-        base_layers = [*base_layers, (f"{source}: {key}", nest("eval.num_chains", chains))]
+        field, chains = (("max_chains", spec.sequential.max_chains) if one_seed
+                         else ("round_chains", spec.sequential.round_chains))
+        base_layers = [*base_layers, (f"{source}: sequential.{field}", nest("eval.num_chains", chains))]
     cfg = trial_config(base_layers, params, seed, source, variants)
     if spec.sequential.enabled:
         check_sequential(cfg, source)

@@ -55,3 +55,15 @@ def test_with_three_seeds_p_and_interval_change_when_only_the_between_seed_sprea
     assert small.diff == pytest.approx(0.5) and large.diff == pytest.approx(0.5)
     assert large.p > 5 * small.p and (large.hi - large.lo) > 3 * (small.hi - small.lo)
     assert (small.verdict, large.verdict) == ("better", stats.NO_DIFFERENCE)
+
+
+def test_the_rule_finds_a_large_difference_and_power_grows_with_seeds():
+    """Power at the measured spreads (benchmarks/verdict_power.py prints the whole table):
+    a true avg_len difference of 1.0 is found most of the time with 5 seeds, less with 3, and
+    one of 0.5 less often than one of 1.0; a rule that never speaks, or ignores seeds, fails."""
+    from benchmarks.verdict_power import fixed_rates
+
+    rates = {(k, d): fixed_rates(np.random.default_rng(11), 1000, k, 50, SPREAD, d)
+             for k, d in ((5, 1.0), (3, 1.0), (5, 0.5))}
+    assert rates[(5, 1.0)] >= 0.65  # 0.76 measured (1,000 pairs; 2 Monte-Carlo SE 0.03)
+    assert rates[(3, 1.0)] < rates[(5, 1.0)] - 0.15 and rates[(5, 0.5)] < rates[(5, 1.0)] - 0.25

@@ -188,8 +188,16 @@ class PolicyModule(L.LightningModule):
         checkpoint["ema_state"] = {k: v.detach().cpu() for k, v in self.ema_state.items()}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
-        """Restore the EMA weights on resume."""
-        self.ema_state = {k: v.clone() for k, v in checkpoint["ema_state"].items()}
+        """Restore the EMA weights on resume. Buffers newer than the checkpoint (the policy's
+        DEFAULTED_BUFFERS, e.g. action normalisation) keep their initial values, in the weights
+        and the EMA: Lightning calls this hook before it loads the state dict strictly."""
+        defaulted = getattr(self.policy, "DEFAULTED_BUFFERS", ())
+        fill = {k: v.detach().clone() for k, v in self.policy.state_dict().items()
+                if k.rsplit(".", 1)[-1] in defaulted}
+        state = checkpoint.setdefault("state_dict", {})
+        for key, value in fill.items():
+            state.setdefault(f"policy.{key}", value)
+        self.ema_state = {k: v.clone() for k, v in {**fill, **checkpoint["ema_state"]}.items()}
 
     def export_weights(self) -> dict[str, Any]:
         """What `policy.pt` holds: EMA and raw weights on the CPU."""

@@ -338,6 +338,26 @@ def test_a_checkpoint_from_before_action_normalisation_loads_and_acts_as_it_did(
         load_policy(ckpt)
 
 
+def test_a_trainer_state_from_before_action_normalisation_resumes_with_its_defaults():
+    import torch
+
+    from models.registry import build_policy
+    from platform.module import PolicyModule
+    from tests.test_reliability_inputs import _small_cfg
+
+    cfg = _small_cfg()
+    module = PolicyModule(build_policy(cfg.policy, cfg.model), cfg.train, cfg.seed)
+    saved: dict = {}
+    module.on_save_checkpoint(saved)
+    old = lambda d, pre="": {k: v for k, v in d.items()  # noqa: E731 - what b142b60 wrote
+                             if k.removeprefix(pre) not in module.policy.DEFAULTED_BUFFERS}
+    checkpoint = {"state_dict": old(module.state_dict(), "policy."), "ema_state": old(saved["ema_state"])}
+    module.on_load_checkpoint(checkpoint)
+    module.load_state_dict(checkpoint["state_dict"])  # strict, as Lightning loads it after the hook
+    assert set(module.ema_state) == set(module.policy.state_dict())
+    assert torch.equal(module.policy.action_scale, torch.ones(cfg.model.action_dim))
+
+
 @pytest.mark.slow
 def test_resume_with_a_truncated_trainer_ckpt_continues_from_the_older_checkpoint(data, tmp_path,
                                                                                   torch_one_thread):

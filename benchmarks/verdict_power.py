@@ -72,7 +72,7 @@ def new_rule(a: np.ndarray, b: np.ndarray, alpha: float = stats.ALPHA) -> str:
 
 def old_within_seed_rule(a: np.ndarray, b: np.ndarray, rng: np.random.Generator, n_perm: int = 2000,
                          alpha: float = stats.ALPHA) -> str:
-    """The rule before issue 25, kept here only to measure it: a permutation test flipping
+    """The rule before the seed-level one (before 2026-12-25), kept here only to measure it: a permutation test flipping
     the signs of paired chain differences within each seed (the trained policies held fixed)."""
     d = (a - b).ravel()
     if not np.any(d):
